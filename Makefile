@@ -1,0 +1,53 @@
+# helijax — every target is listed by `make help` (the '##' comments below).
+PYTHON ?= python3.11
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+export JAX_PLATFORMS ?= cpu
+
+# Knobs (comments on their own lines: a trailing comment would put spaces into the value).
+# CONFIG: experiment config, paper | tiny.  SEED: the run's seed.
+# DATA: a dataset directory (default: the simulator's, generated on demand).
+# RECIPE: ReLU training recipe for reproduce, fast | paper.  OUT: where reports go.
+CONFIG ?= paper
+SEED   ?= 0
+DATA   ?=
+RECIPE ?= fast
+OUT    ?= reports
+
+.DEFAULT_GOAL := help
+.PHONY: help setup test lint bench reproduce simulate sweep-hidden-units sweep-horizon ablate-init clean
+
+help: ## list the targets
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
+
+setup: ## create .venv and install helijax with its pinned dependencies (-e .[dev])
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --upgrade pip
+	$(VENV)/bin/pip install -c .ci/constraints.txt -e '.[dev]'
+
+test: ## run the test suite on the CPU (what CI runs)
+	$(PY) -m pytest -q tests
+
+lint: ## ruff over the package, experiments and tests
+	$(VENV)/bin/ruff check helijax experiments tests
+
+bench: ## speed/memory benchmarks, JSON results under bench/
+	$(PY) -m experiments.bench --out bench
+
+simulate: ## generate the simulator data set (CONFIG=paper|tiny, SEED) under data/
+	$(VENV)/bin/helijax simulate --preset $(CONFIG) --seed $(SEED) --out data/sim-$(CONFIG)-$(SEED)
+
+reproduce: ## the paper's whole study -> reports/<run>/ (DATA=dir to use imported logs, RECIPE=fast|paper)
+	$(VENV)/bin/helijax reproduce --config $(CONFIG) --seed $(SEED) --recipe $(RECIPE) --out $(OUT) $(if $(DATA),--data $(DATA))
+
+sweep-hidden-units: ## ReLU train/validation RMS against N (paper Fig. 6)
+	$(PY) -m experiments.sweep_hidden_units --config $(CONFIG) --seed $(SEED) --out $(OUT) $(if $(DATA),--data $(DATA))
+
+sweep-horizon: ## lag models and ReLU against the horizon H
+	$(PY) -m experiments.sweep_horizon --config $(CONFIG) --seed $(SEED) --out $(OUT) $(if $(DATA),--data $(DATA))
+
+ablate-init: ## gaussian vs exemplar initialisation (paper Section V-C, Fig. 4)
+	$(PY) -m experiments.ablate_init --config $(CONFIG) --seed $(SEED) --out $(OUT) $(if $(DATA),--data $(DATA))
+
+clean: ## remove generated data, runs, reports and benchmark results
+	rm -rf data runs reports bench .pytest_cache

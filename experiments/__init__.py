@@ -1,0 +1,1 @@
+"""Experiment scripts: each declares a config and calls helijax; no maths lives here."""

@@ -1,0 +1,47 @@
+"""The ``helijax`` command line: parses arguments and calls library functions.
+
+Each subcommand lives in :mod:`helijax.commands` as a module with
+``register(subparsers)``; the work itself stays in the library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from helijax.errors import HelijaxError
+
+# Subcommand modules, in the order ``helijax --help`` lists them.
+COMMANDS = ("simulate", "import_stanford", "fit", "evaluate", "reproduce")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="helijax",
+        description="Learn aerobatic helicopter dynamics from flight logs (Punjani & Abbeel, ICRA 2015).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        importlib.import_module(f"helijax.commands.{name}").register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "run", None):
+        parser.print_help()
+        return 0
+    try:
+        return int(args.run(args) or 0)
+    except HelijaxError as e:
+        print(f"helijax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"helijax {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""From :class:`~helijax.data.dataset.Parts` to model-ready arrays: resample, split, index.
+
+The protocol of Section V: data at 50 Hz, H = 0.5 s, 10 s parts split at
+random *by part* into train / validation / test (318 / 152 / 159 of 629),
+maneuver labels kept for reporting only.
+
+Axis legend: P parts, T samples, E examples, F features per sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+from scipy import signal
+
+from helijax import features
+from helijax.data.dataset import ARRAY_FIELDS, Parts
+
+PAPER_SPLIT = (318, 152, 159)  # parts in train / validation / test, of 629 (Section V-A)
+SPLIT_NAMES = ("train", "val", "test")
+
+
+def _continuous_sign(q_PT4):
+    """Flip quaternion signs so consecutive samples lie in the same hemisphere (q ≡ −q)."""
+    dots = np.sum(q_PT4[:, 1:] * q_PT4[:, :-1], axis=-1)
+    flips = np.concatenate([np.zeros_like(dots[:, :1]), np.cumsum(dots < 0, axis=1)], axis=1)
+    return np.where((flips % 2 == 1)[..., None], -q_PT4, q_PT4)
+
+
+def anti_alias_taps(factor: int) -> np.ndarray:
+    """Linear-phase low-pass FIR for decimation by ``factor`` (cut-off at 80 % of the new Nyquist)."""
+    numtaps = 8 * factor + 1
+    return signal.firwin(numtaps, 0.8 / factor)
+
+
+def resample(parts: Parts, rate_hz: float) -> Parts:
+    """Anti-alias filter and decimate every channel to ``rate_hz`` (an integer divisor).
+
+    The filter is *causal* (output at t uses inputs at or before t) and applied
+    identically to states, controls and f̃, so the relations between channels
+    are those of a zero-phase filter shifted by a constant delay — no feature
+    ever sees the future. Timestamps are shifted back by that delay, and the
+    filter's warm-up samples are dropped.
+    """
+    if np.isclose(rate_hz, parts.rate_hz):
+        return parts
+    factor = parts.rate_hz / rate_hz
+    if factor < 1 or abs(factor - round(factor)) > 1e-6:
+        raise ValueError(f"can only decimate by an integer factor: {parts.rate_hz} Hz -> {rate_hz} Hz")
+    factor = int(round(factor))
+    taps = anti_alias_taps(factor)
+    warm = len(taps) - 1
+    delay_s = 0.5 * warm / parts.rate_hz
+
+    def filt(a):
+        y = signal.lfilter(taps, 1.0, np.asarray(a, np.float64), axis=1)
+        return y[:, warm::factor]
+
+    out = {k: filt(getattr(parts, k)).astype(np.float32) for k in ARRAY_FIELDS if k not in ("t", "q")}
+    q = filt(_continuous_sign(np.asarray(parts.q, np.float64)))
+    out["q"] = (q / np.linalg.norm(q, axis=-1, keepdims=True)).astype(np.float32)
+    out["t"] = parts.t[:, warm::factor] - delay_s
+    f_true = None if parts.f_true is None else filt(parts.f_true).astype(np.float32)
+    length = np.maximum((parts.length - warm + factor - 1) // factor, 0).astype(np.int32)
+    hidden = None if parts.hidden is None else {k: filt(a).astype(np.float32) for k, a in parts.hidden.items()}
+    meta = dict(parts.meta, resampled_from_hz=parts.rate_hz, anti_alias_delay_s=delay_s)
+    return dataclasses.replace(parts, rate_hz=rate_hz, f_true=f_true, length=length, hidden=hidden, meta=meta, **out)
+
+
+def split_parts(num_parts: int, seed: int, sizes=PAPER_SPLIT) -> dict[str, np.ndarray]:
+    """Random split of part indices in the proportions ``sizes`` (train, val, test), seeded.
+
+    With the paper's 629 parts this gives exactly 318 / 152 / 159.
+    """
+    total = sum(sizes)
+    n_train = int(round(num_parts * sizes[0] / total))
+    n_val = int(round(num_parts * sizes[1] / total))
+    perm = np.random.default_rng(seed).permutation(num_parts)
+    cuts = [perm[:n_train], perm[n_train : n_train + n_val], perm[n_train + n_val :]]
+    return {name: np.sort(c) for name, c in zip(SPLIT_NAMES, cuts)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Split:
+    """One split ready for models: per-sample features and the example index.
+
+    ``xy`` is ``[P, T, 15]`` (x_t then y_t), ``f`` the targets ``[P, T, 6]``;
+    ``index`` ``[E, 2]`` lists every (part, t) whose window fits the part.
+    """
+
+    xy: jnp.ndarray
+    f: jnp.ndarray
+    index: np.ndarray
+    num_lags: int
+    parts: Parts
+
+    @property
+    def num_examples(self) -> int:
+        return int(self.index.shape[0])
+
+    def example_maneuver(self) -> np.ndarray:
+        """Maneuver id of each example ``[E]`` (for reporting only)."""
+        return self.parts.maneuver[self.index[:, 0]]
+
+
+def make_split(parts: Parts, num_lags: int) -> Split:
+    """Features and example index of ``parts`` (already at the model rate)."""
+    xy = features.sample_features(jnp.asarray(parts.v), jnp.asarray(parts.w), jnp.asarray(parts.u), parts.dt)
+    return Split(
+        xy=xy,
+        f=jnp.asarray(parts.f_obs),
+        index=features.example_index(parts.length, num_lags),
+        num_lags=num_lags,
+        parts=parts,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """A dataset at the model rate, split by part; what every model's fit/evaluate takes."""
+
+    splits: dict[str, Split]
+    rate_hz: float
+    horizon_s: float
+    num_lags: int
+    maneuver_names: tuple[str, ...]
+    dropped_parts: int  # parts too short for the horizon, counted (not silently lost)
+
+
+def prepare(parts: Parts, rate_hz: float = 50.0, horizon_s: float = 0.5, seed: int = 0, sizes=PAPER_SPLIT) -> Prepared:
+    """Resample to ``rate_hz``, split by part with ``seed``, and index windows of ``horizon_s``."""
+    parts = resample(parts, rate_hz)
+    num_lags = features.lags_for(horizon_s, rate_hz)
+    keep = np.flatnonzero(parts.length > num_lags)
+    dropped = parts.num_parts - keep.size
+    parts = parts.select(keep)
+    idx = split_parts(parts.num_parts, seed, sizes)
+    return Prepared(
+        splits={name: make_split(parts.select(i), num_lags) for name, i in idx.items()},
+        rate_hz=rate_hz,
+        horizon_s=horizon_s,
+        num_lags=num_lags,
+        maneuver_names=parts.maneuver_names,
+        dropped_parts=int(dropped),
+    )

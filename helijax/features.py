@@ -1,0 +1,94 @@
+"""Model inputs: the per-sample features x_t, y_t, the β map and lagged windows.
+
+Paper notation (Sections III–IV):
+  x_t = [v ω 1]            state features, 7 per sample (body frame)
+  y_t = [u u̇]              control features, 8 per sample
+  β(z) = [z, max(0,z)², min(0,z)²]   elementwise (Eq. 5)
+  p_t = (x_{t−K}, y_{t−K}, …, x_t, y_t)   the window of Eq. 6–7, K = H · rate
+
+Every feature at time t uses samples at or before t only: u̇ is a backward
+difference and windows end at t ("causal"; tested by perturbing the future).
+
+Axis legend: P parts, T samples, E examples (part, time) pairs, K lags
+(window of K + 1 samples), D window width = (K + 1) · 15.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+X_SIZE = 7  # [v (3), ω (3), 1]
+Y_SIZE = 8  # [u (4), u̇ (4)]
+XY_SIZE = X_SIZE + Y_SIZE
+
+
+def beta(z):
+    """β of Eq. 5 applied elementwise: ``[..., d] -> [..., 3d]`` as blocks ``[z, z₊², z₋²]``."""
+    return jnp.concatenate([z, jnp.maximum(z, 0.0) ** 2, jnp.minimum(z, 0.0) ** 2], axis=-1)
+
+
+def backward_difference(u_T, dt):
+    """``(u[t] − u[t−1]) / dt`` along axis -2 (time); 0 at the first sample (no look-ahead)."""
+    d = jnp.diff(u_T, axis=-2) / dt
+    return jnp.concatenate([jnp.zeros_like(u_T[..., :1, :]), d], axis=-2)
+
+
+def state_features(v, w):
+    """``x = [v ω 1]`` per sample: ``[..., 3], [..., 3] -> [..., 7]``."""
+    return jnp.concatenate([v, w, jnp.ones_like(v[..., :1])], axis=-1)
+
+
+def control_features(u_T, dt):
+    """``y = [u u̇]`` per sample with a causal backward-difference u̇: ``[..., T, 4] -> [..., T, 8]``."""
+    return jnp.concatenate([u_T, backward_difference(u_T, dt)], axis=-1)
+
+
+def sample_features(v_T, w_T, u_T, dt):
+    """Per-sample ``[x_t, y_t]`` (15 numbers), the row that windows are cut from."""
+    return jnp.concatenate([state_features(v_T, w_T), control_features(u_T, dt)], axis=-1)
+
+
+def lags_for(horizon_s: float, rate_hz: float) -> int:
+    """Number of lags K for a horizon H [s] at ``rate_hz``: H = 0.5 s at 50 Hz gives 25."""
+    k = horizon_s * rate_hz
+    if k < 0 or abs(k - round(k)) > 1e-6:
+        raise ValueError(f"horizon {horizon_s} s is not a whole number of samples at {rate_hz} Hz")
+    return int(round(k))
+
+
+def example_index(length_P, num_lags: int) -> np.ndarray:
+    """All ``(part, t)`` pairs whose window ``[t − K, t]`` lies inside the part: ``[E, 2]`` int32."""
+    length_P = np.asarray(length_P)
+    rows = [
+        np.stack([np.full(n - num_lags, p), np.arange(num_lags, n)], axis=1)
+        for p, n in enumerate(length_P)
+        if n > num_lags
+    ]
+    if not rows:
+        return np.zeros((0, 2), np.int32)
+    return np.concatenate(rows).astype(np.int32)
+
+
+def window(seq_PTF, index_E2, num_lags: int):
+    """Cut windows ``seq[p, t−K : t+1]`` for each ``(p, t)``: ``-> [E, K + 1, F]`` (oldest first)."""
+
+    def one(pt):
+        p, t = pt[0], pt[1]
+        start = (p, t - num_lags, 0)
+        return jax.lax.dynamic_slice(seq_PTF, start, (1, num_lags + 1, seq_PTF.shape[-1]))[0]
+
+    return jax.vmap(one)(jnp.asarray(index_E2))
+
+
+def flat_window(seq_PTF, index_E2, num_lags: int):
+    """The paper's ``p_t`` as flat rows ``[E, (K + 1) · F]`` (time-major: x_{t−K}, y_{t−K}, …)."""
+    w = window(seq_PTF, index_E2, num_lags)
+    return w.reshape(w.shape[0], -1)
+
+
+def at_index(seq_PTF, index_E2):
+    """``seq[p, t]`` for each example: ``-> [E, F]``."""
+    index_E2 = jnp.asarray(index_E2)
+    return seq_PTF[index_E2[:, 0], index_E2[:, 1]]
