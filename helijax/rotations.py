@@ -100,11 +100,13 @@ def from_axis_angle(axis, angle):
 
 def from_rotation_vector(phi):
     """Unit quaternion ``exp(φ/2)`` of the rotation vector ``φ`` [rad]; exact near 0."""
-    angle = jnp.linalg.norm(phi, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    # sin(a/2)/a written with sinc so that φ = 0 has a finite, exact gradient.
-    scale = 0.5 * jnp.sinc(half / jnp.pi)
-    return jnp.concatenate([jnp.cos(half), scale * phi], axis=-1)
+    th2 = jnp.sum(phi * phi, axis=-1, keepdims=True)
+    small = th2 < 1e-8
+    # Series below |φ| = 1e-4 keeps the value and the gradient finite at φ = 0.
+    th = jnp.sqrt(jnp.where(small, 1.0, th2))
+    w = jnp.where(small, 1.0 - th2 / 8.0, jnp.cos(0.5 * th))
+    scale = jnp.where(small, 0.5 - th2 / 48.0, jnp.sin(0.5 * th) / th)
+    return jnp.concatenate([w, scale * phi], axis=-1)
 
 
 def to_rotation_vector(q):
