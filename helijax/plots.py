@@ -1,0 +1,673 @@
+"""The paper's figures (Punjani & Abbeel 2015, Fig. 3-7) as pure functions from arrays/dicts to PNG files.
+
+Every public function takes plain NumPy arrays or the ``metrics.json`` dict, writes one PNG and returns its
+path. Figures are built on ``matplotlib.figure.Figure`` directly (rendered by Agg), so neither pyplot nor
+the backend is touched and the functions are safe to call from tests, the CLI, workers and notebooks alike.
+
+Inputs containing NaN or inf raise ``ValueError``: a silently broken line in a figure is worse than a crash.
+
+Axis legend for array names: T time steps, U hidden units, N hidden-unit counts, H horizons, S seeds.
+"""
+
+from __future__ import annotations
+
+import os
+import zlib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+# Figure, not pyplot: saving a bare Figure to PNG always goes through the Agg canvas, so there is no need
+# for matplotlib.use(), which would switch the backend of a caller's whole process (e.g. a notebook).
+from matplotlib.figure import Figure
+
+DPI = 150
+
+# One colour (Okabe-Ito, colour-blind safe) and one marker per model, used by every figure so a model
+# looks the same everywhere. Linear Accel is blue as in the paper's Fig. 5.
+MODEL_COLOURS: dict[str, str] = {
+    "linear-accel": "#0072B2",  # blue
+    "linear-lag": "#E69F00",  # orange
+    "quadratic-lag": "#009E73",  # bluish green
+    "linear-lag-states": "#CC79A7",  # reddish purple
+    "relu-net": "#D55E00",  # vermillion
+    "relu-deep": "#56B4E9",  # sky blue
+}
+MODEL_MARKERS: dict[str, str] = {
+    "linear-accel": "o",
+    "linear-lag": "s",
+    "quadratic-lag": "^",
+    "linear-lag-states": "D",
+    "relu-net": "v",
+    "relu-deep": "P",
+}
+DISPLAY_NAMES: dict[str, str] = {
+    "linear-accel": "Linear Accel",
+    "linear-lag": "Linear Lag",
+    "quadratic-lag": "Quadratic Lag",
+    "linear-lag-states": "Linear Lag + states",
+    "relu-net": "ReLU Net",
+    "relu-deep": "ReLU Deep",
+}
+MODEL_ORDER: tuple[str, ...] = tuple(MODEL_COLOURS)
+OBSERVED_COLOUR = "#000000"
+# Unknown models get one of these, chosen by a stable hash of the name (Python's hash() is salted per run).
+_FALLBACK_COLOURS = ("#7F7F7F", "#882255", "#44AA99", "#332288", "#999933")
+_FALLBACK_MARKERS = ("X", "*", "h", "<", ">")
+
+# The six regressed components of f~ (Eq. 1): body-frame linear (fv) and angular (fw) accelerations.
+COMPONENTS: tuple[str, ...] = ("fv_x", "fv_y", "fv_z", "fw_x", "fw_y", "fw_z")
+COMPONENT_UNITS: dict[str, str] = {
+    "fv_x": "m/s²",
+    "fv_y": "m/s²",
+    "fv_z": "m/s²",
+    "fw_x": "rad/s²",
+    "fw_y": "rad/s²",
+    "fw_z": "rad/s²",
+}
+COMPONENT_NAMES: dict[str, str] = {
+    "fv_x": "fore-aft accel.",
+    "fv_y": "lateral accel.",
+    "fv_z": "up-down accel.",
+    "fw_x": "roll ang. accel.",
+    "fw_y": "pitch ang. accel.",
+    "fw_z": "yaw ang. accel.",
+}
+# Paul Tol's "bright" scheme: colour-blind safe and distinct from the per-model palette above.
+COMPONENT_COLOURS: dict[str, str] = {
+    "fv_x": "#4477AA",
+    "fv_y": "#66CCEE",
+    "fv_z": "#228833",
+    "fw_x": "#CCBB44",
+    "fw_y": "#EE6677",
+    "fw_z": "#AA3377",
+}
+
+
+# ----------------------------------------------------------------------------------------------- styling
+
+
+def model_colour(model: str) -> str:
+    """Colour of a model: the shared mapping, or a stable fallback for unknown names."""
+    if model in MODEL_COLOURS:
+        return MODEL_COLOURS[model]
+    return _FALLBACK_COLOURS[zlib.crc32(model.encode()) % len(_FALLBACK_COLOURS)]
+
+
+def model_marker(model: str) -> str:
+    """Marker of a model: the shared mapping, or a stable fallback for unknown names."""
+    if model in MODEL_MARKERS:
+        return MODEL_MARKERS[model]
+    return _FALLBACK_MARKERS[zlib.crc32(model.encode()) % len(_FALLBACK_MARKERS)]
+
+
+def display_name(model: str) -> str:
+    """Human-readable model name for legends (unknown names are shown as given)."""
+    return DISPLAY_NAMES.get(model, model)
+
+
+def _ordered(models) -> list[str]:
+    """Known models in the paper's order first, then unknown ones in the order given."""
+    models = list(models)
+    return [m for m in MODEL_ORDER if m in models] + [m for m in models if m not in MODEL_ORDER]
+
+
+def _component_label(component: str) -> str:
+    if component == "overall":
+        return "overall, all components (fv: m/s², fw: rad/s²)"
+    name = COMPONENT_NAMES.get(component, component)
+    unit = COMPONENT_UNITS.get(component)
+    return f"{component} {name} ({unit})" if unit else component
+
+
+# ---------------------------------------------------------------------------------------------- checking
+
+
+def _finite(name: str, values, ndim: int | tuple[int, ...] | None = 1) -> np.ndarray:
+    """`values` as a float array, raising ValueError if it is empty, has the wrong rank or holds NaN/inf."""
+    arr = np.asarray(values, dtype=float)
+    ndims = (ndim,) if isinstance(ndim, int) else ndim
+    if ndims is not None and arr.ndim not in ndims:
+        raise ValueError(f"{name}: expected an array of rank {ndim}, got shape {arr.shape}")
+    if arr.size == 0:
+        raise ValueError(f"{name}: empty array")
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+        raise ValueError(f"{name}: {bad} non-finite value(s) (NaN or inf); refusing to plot them")
+    return arr
+
+
+def _finite_scalar(name: str, value) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {value!r}") from None
+    if not np.isfinite(x):
+        raise ValueError(f"{name}: non-finite value {x} (NaN or inf); refusing to plot it")
+    return x
+
+
+def _same_length(name_a: str, a: np.ndarray, name_b: str, b: np.ndarray) -> None:
+    if a.shape[-1] != b.shape[-1]:
+        raise ValueError(f"{name_b} has length {b.shape[-1]} but {name_a} has length {a.shape[-1]}")
+
+
+# ------------------------------------------------------------------------------------------------ saving
+
+
+def _figure(width_in: float, height_in: float) -> Figure:
+    # Constrained layout keeps rotated tick labels, legends and twin axes from overlapping.
+    return Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained")
+
+
+def _save(fig: Figure, path) -> Path:
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"{path}: figures are written as PNG; give a path ending in .png")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # Write then rename so a crash mid-write never leaves a truncated PNG behind for `reproduce`.
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fig.savefig(tmp, dpi=DPI, format="png")
+    os.replace(tmp, path)
+    return path
+
+
+def _style_axes(ax) -> None:
+    ax.grid(True, alpha=0.3, linewidth=0.6)
+    ax.set_axisbelow(True)
+
+
+# -------------------------------------------------------------------------------------------------- Fig. 3
+
+
+def _check_parts(caller: str, t_s, observed, predictions, titles) -> int:
+    n_parts = len(t_s)
+    if n_parts == 0:
+        raise ValueError(f"{caller}: no parts given")
+    if not (len(observed) == len(titles) == n_parts):
+        raise ValueError(
+            f"{caller}: {n_parts} time arrays, {len(observed)} observed arrays and {len(titles)} titles; "
+            "they must match (one per part)"
+        )
+    for model, preds in predictions.items():
+        if len(preds) != n_parts:
+            raise ValueError(f"{caller}: model {model!r} has {len(preds)} prediction arrays, expected {n_parts}")
+    return n_parts
+
+
+def _draw_part(ax, i: int, t_s, observed, predictions, unit: str) -> dict[str, float]:
+    """Observed and predicted traces of part i on `ax`; returns each model's RMS error on the part."""
+    t_T = _finite(f"t_s[{i}]", t_s[i])
+    obs_T = _finite(f"observed[{i}]", observed[i])
+    _same_length(f"t_s[{i}]", t_T, f"observed[{i}]", obs_T)
+    ax.plot(t_T, obs_T, color=OBSERVED_COLOUR, linewidth=1.8, label="Observed")
+    rms = {}
+    for model in _ordered(predictions):
+        pred_T = _finite(f"predictions[{model!r}][{i}]", predictions[model][i])
+        _same_length(f"t_s[{i}]", t_T, f"predictions[{model!r}][{i}]", pred_T)
+        rms[model] = float(np.sqrt(np.mean((pred_T - obs_T) ** 2)))
+        label = f"{display_name(model)} (RMS {rms[model]:.2f} {unit})"
+        ax.plot(t_T, pred_T, color=model_colour(model), linewidth=1.2, alpha=0.9, label=label)
+    ax.axhline(0.0, color="0.5", linewidth=0.6, zorder=0)
+    ax.set_xlim(t_T[0], t_T[-1])
+    _style_axes(ax)
+    return rms
+
+
+def fig3_updown(
+    t_s: Sequence,
+    observed: Sequence,
+    predictions: Mapping[str, Sequence],
+    titles: Sequence[str],
+    path,
+) -> Path:
+    """Fig. 3: observed vs predicted up-down acceleration fv_z (m/s²) over test parts, one subplot per part."""
+    n_parts = _check_parts("fig3_updown", t_s, observed, predictions, titles)
+    fig = _figure(10.0, 2.7 * n_parts + 0.6)
+    axes = fig.subplots(n_parts, 1, squeeze=False)[:, 0]
+    for i, ax in enumerate(axes):
+        _draw_part(ax, i, t_s, observed, predictions, "m/s²")
+        ax.set_title(str(titles[i]), fontsize=11)
+        ax.set_ylabel("up-down accel. fv_z (m/s²)")
+        # Outside the axes: the traces fill the whole panel, so any inside spot would hide data.
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, framealpha=0.9)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle("Observed and predicted up-down acceleration on test-set parts", fontsize=12)
+    return _save(fig, path)
+
+
+def maneuver_gallery(
+    t_s: Sequence,
+    observed: Sequence,
+    predictions: Mapping[str, Sequence],
+    titles: Sequence[str],
+    path,
+    *,
+    component: str = "fv_z",
+    ncols: int = 3,
+) -> Path:
+    """Fig. 3 as a grid: one small observed-vs-predicted panel per maneuver (e.g. one test part of each)."""
+    n_parts = _check_parts("maneuver_gallery", t_s, observed, predictions, titles)
+    unit = COMPONENT_UNITS.get(component, "")
+    ncols = max(1, min(ncols, n_parts))
+    nrows = -(-n_parts // ncols)
+    fig = _figure(4.2 * ncols, 2.4 * nrows + 0.9)
+    grid = fig.subplots(nrows, ncols, squeeze=False)
+    for i, ax in enumerate(grid.flat):
+        if i >= n_parts:
+            ax.set_visible(False)
+            continue
+        rms = _draw_part(ax, i, t_s, observed, predictions, unit)
+        # Per-panel RMS under the title (three models a line): inside the axes it would cover the traces.
+        cells = [f"{display_name(m)} {v:.2f}" for m, v in rms.items()]
+        lines = [", ".join(cells[k : k + 3]) for k in range(0, len(cells), 3)]
+        if lines:
+            lines[0] = f"RMS ({unit}): " + lines[0]
+        ax.set_title("\n".join([str(titles[i]).replace("_", " ")] + lines), fontsize=8.5)
+        if i % ncols == 0:
+            ax.set_ylabel(f"{component} ({unit})")
+        if i >= n_parts - ncols:
+            ax.set_xlabel("time (s)")
+        ax.tick_params(labelsize=8)
+    handles, _ = grid.flat[0].get_legend_handles_labels()
+    labels = ["Observed"] + [display_name(m) for m in _ordered(predictions)]
+    fig.legend(handles, labels, loc="outside lower center", ncols=len(labels), fontsize=9, frameon=False)
+    fig.suptitle(f"Observed and predicted {COMPONENT_NAMES.get(component, component)} per maneuver", fontsize=12)
+    return _save(fig, path)
+
+
+# -------------------------------------------------------------------------------------------------- Fig. 4
+
+
+def _off_on_fractions(activity_N: np.ndarray) -> tuple[float, float]:
+    # Activity fractions are counts / n_examples, so "never" and "always" are exactly 0.0 and 1.0.
+    return float(np.mean(activity_N == 0.0)), float(np.mean(activity_N == 1.0))
+
+
+def _check_activity(name: str, activity_N) -> np.ndarray:
+    arr = _finite(name, activity_N)
+    if np.any(arr < 0.0) or np.any(arr > 1.0):
+        raise ValueError(f"{name}: activation fractions must lie in [0, 1], got range [{arr.min()}, {arr.max()}]")
+    return arr
+
+
+def dead_or_saturated_fraction(activity) -> float:
+    """Fraction of hidden units never active (0) or always active (1) over the data: the paper's "not useful"."""
+    off, on = _off_on_fractions(_check_activity("activity", activity))
+    return off + on
+
+
+def fig4_activity(activity: Mapping[str, np.ndarray], path, bins: int = 20) -> Path:
+    """Fig. 4: histograms of per-unit activation fraction over the training set, one panel per initialisation."""
+    if len(activity) == 0:
+        raise ValueError("fig4_activity: no activity arrays given")
+    names = list(activity)
+    fig = _figure(5.0 * len(names), 4.0)
+    axes = fig.subplots(1, len(names), squeeze=False, sharey=True)[0]
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    for ax, name in zip(axes, names, strict=True):
+        act_N = _check_activity(f"activity[{name!r}]", activity[name])
+        off, on = _off_on_fractions(act_N)
+        useful = act_N[(act_N > 0.0) & (act_N < 1.0)]
+        useless = act_N[(act_N == 0.0) | (act_N == 1.0)]
+        # Stacked so the units at exactly 0 or 1 stand out inside the edge bins instead of hiding in them.
+        ax.hist(
+            [useful, useless],
+            bins=edges,
+            stacked=True,
+            color=["#0072B2", "#D55E00"],
+            edgecolor="white",
+            linewidth=0.5,
+            label=["active on some examples", "always off / always on"],
+        )
+        ax.set_title(f"{name} initialisation (N = {act_N.size} units)", fontsize=11)
+        ax.set_xlabel("fraction of training examples on which unit is active (0–1)")
+        ax.set_xlim(0.0, 1.0)
+        ax.text(
+            0.5,
+            0.97,
+            f"always off: {100 * off:.1f} %   always on: {100 * on:.1f} %\nnot useful: {100 * (off + on):.1f} %",
+            transform=ax.transAxes,
+            ha="center",
+            va="top",
+            fontsize=9,
+            bbox={"boxstyle": "round", "facecolor": "white", "edgecolor": "0.7", "alpha": 0.9},
+        )
+        _style_axes(ax)
+    axes[0].set_ylabel("number of hidden units")
+    axes[-1].legend(loc="center right", fontsize=8, framealpha=0.9)
+    fig.suptitle("Hidden-unit activation over the training set", fontsize=12)
+    return _save(fig, path)
+
+
+# -------------------------------------------------------------------------------------------------- Fig. 5
+
+
+def _metric_models(metrics: Mapping, models) -> list[str]:
+    if models is None:
+        # Anything that is not a model entry (e.g. run metadata) has no "rms" table and is left out.
+        models = [m for m, v in metrics.items() if isinstance(v, Mapping) and "rms" in v]
+        models = _ordered(models)
+    else:
+        models = list(models)
+        missing = [m for m in models if m not in metrics]
+        if missing:
+            raise ValueError(f"models {missing} not in metrics (have {sorted(metrics)})")
+    if not models:
+        raise ValueError("metrics: no model entries with an 'rms' table")
+    return models
+
+
+def _maneuvers(metrics: Mapping, models: Sequence[str]) -> list[str]:
+    # Union in first-seen order, so a maneuver missing for one model still gets a group.
+    seen: dict[str, None] = {}
+    for m in models:
+        for man in metrics[m].get("per_maneuver", {}):
+            if man == "overall":
+                raise ValueError(f"metrics[{m!r}]: a maneuver named 'overall' clashes with the overall group")
+            seen.setdefault(man, None)
+    return list(seen)
+
+
+def _lookup(metrics: Mapping, model: str, maneuver: str | None, component: str) -> float | None:
+    """RMS of one component; None where the maneuver or component is absent, ValueError where it is NaN."""
+    entry = metrics[model]
+    table = entry.get("rms", {}) if maneuver is None else entry.get("per_maneuver", {}).get(maneuver)
+    if table is None or component not in table or table[component] is None:
+        return None
+    where = f"metrics[{model!r}]" + ("['rms']" if maneuver is None else f"['per_maneuver'][{maneuver!r}]")
+    return _finite_scalar(f"{where}[{component!r}]", table[component])
+
+
+def _group_axis(ax, labels: Sequence[str]) -> None:
+    ax.set_xticks(np.arange(len(labels)))
+    ax.set_xticklabels(
+        [lab.replace("_", " ") for lab in labels], rotation=35, ha="right", rotation_mode="anchor", fontsize=9
+    )
+    ax.get_xticklabels()[-1].set_fontweight("bold")  # the "overall" group
+    # Dashed separator so "overall" is not read as one more maneuver.
+    ax.axvline(len(labels) - 1.5, color="0.4", linestyle="--", linewidth=0.8)
+    ax.set_xlim(-0.6, len(labels) - 0.4)
+
+
+def fig5_per_maneuver(metrics: Mapping, path, component: str = "fv_z", models=None) -> Path:
+    """Fig. 5 (bottom): grouped bars of test RMS of one component per maneuver for each model, plus "overall"."""
+    models = _metric_models(metrics, models)
+    maneuvers = _maneuvers(metrics, models)
+    groups = maneuvers + ["overall"]
+    if all(_lookup(metrics, m, None, component) is None for m in models):
+        raise ValueError(f"metrics: component {component!r} not in the 'rms' table of any of {models}")
+    width = 0.8 / len(models)
+    # Wide enough for ~6 bars per group, capped so 19 maneuvers still fit a page.
+    fig = _figure(min(16.0, max(8.0, 0.45 * len(groups) * max(1.0, len(models) / 4) + 2.0)), 5.5)
+    ax = fig.subplots()
+    for j, model in enumerate(models):
+        x = np.arange(len(groups)) + (j - (len(models) - 1) / 2) * width
+        vals = [_lookup(metrics, model, man, component) for man in maneuvers] + [
+            _lookup(metrics, model, None, component)
+        ]
+        # Absent entries are left as gaps (a model not evaluated on a maneuver), never drawn as zero.
+        keep = [i for i, v in enumerate(vals) if v is not None]
+        ax.bar(
+            x[keep],
+            [vals[i] for i in keep],
+            width=width,
+            color=model_colour(model),
+            label=display_name(model),
+            edgecolor="white",
+            linewidth=0.4,
+        )
+        if vals[-1] is not None:
+            ax.text(x[-1], vals[-1], f"{vals[-1]:.2f}", ha="center", va="bottom", rotation=90, fontsize=7)
+    _group_axis(ax, groups)
+    ax.set_ylabel(f"test RMS error, {_component_label(component)}")
+    ax.set_xlabel("maneuver")
+    ax.margins(y=0.12)
+    split = metrics[models[0]].get("split", "test")
+    ax.set_title(f"RMS error in {COMPONENT_NAMES.get(component, component)} per maneuver ({split} set)")
+    fig.legend(ncols=min(len(models), 6), fontsize=8, loc="outside upper center", frameon=False)
+    _style_axes(ax)
+    ax.grid(False, axis="x")
+    return _save(fig, path)
+
+
+def fig5_components(metrics: Mapping, path, models=("linear-accel", "relu-net")) -> Path:
+    """Fig. 5 (top, middle): per-maneuver test RMS of every component for each model, one panel per model."""
+    models = _metric_models(metrics, models)
+    maneuvers = _maneuvers(metrics, models)
+    groups = maneuvers + ["overall"]
+    present = [c for c in COMPONENTS if any(_lookup(metrics, m, None, c) is not None for m in models)]
+    if not present:
+        raise ValueError(f"metrics: none of the components {COMPONENTS} present for models {models}")
+    width = 0.8 / len(present)
+    fig = _figure(min(16.0, max(9.0, 0.7 * len(groups) + 2.5)), 3.6 * len(models) + 1.0)
+    axes = fig.subplots(len(models), 1, squeeze=False, sharex=True, sharey=True)[:, 0]
+    ref_overall = _lookup(metrics, models[0], None, "overall")
+    for ax, model in zip(axes, models, strict=True):
+        for j, comp in enumerate(present):
+            x = np.arange(len(groups)) + (j - (len(present) - 1) / 2) * width
+            vals = [_lookup(metrics, model, man, comp) for man in maneuvers] + [_lookup(metrics, model, None, comp)]
+            keep = [i for i, v in enumerate(vals) if v is not None]
+            ax.bar(
+                x[keep],
+                [vals[i] for i in keep],
+                width=width,
+                color=COMPONENT_COLOURS[comp],
+                label=_component_label(comp),
+                edgecolor="white",
+                linewidth=0.3,
+            )
+        # The overall RMS (all components together) as a black bar across each group, like the paper's total.
+        overall = [_lookup(metrics, model, man, "overall") for man in maneuvers] + [
+            _lookup(metrics, model, None, "overall")
+        ]
+        for i, v in enumerate(overall):
+            if v is not None:
+                ax.hlines(
+                    v,
+                    i - 0.42,
+                    i + 0.42,
+                    color="black",
+                    linewidth=1.6,
+                    label="overall RMS (all components)" if i == len(groups) - 1 else None,
+                )
+        title = f"{display_name(model)}"
+        if overall[-1] is not None:
+            title += f": overall test RMS {overall[-1]:.2f}"
+            if model != models[0] and ref_overall:
+                title += f" ({100 * (1 - overall[-1] / ref_overall):.0f} % lower than {display_name(models[0])})"
+        ax.set_title(title, fontsize=11, color=model_colour(model))
+        ax.set_ylabel("test RMS error\n(fv: m/s², fw: rad/s²)")
+        _style_axes(ax)
+        ax.grid(False, axis="x")
+    _group_axis(axes[-1], groups)
+    for ax in axes[:-1]:
+        ax.axvline(len(groups) - 1.5, color="0.4", linestyle="--", linewidth=0.8)
+    axes[-1].set_xlabel("maneuver")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, ncols=4, fontsize=8, loc="outside lower center", frameon=False)
+    fig.suptitle("Per-maneuver RMS prediction error by acceleration component", fontsize=12)
+    return _save(fig, path)
+
+
+# -------------------------------------------------------------------------------------------------- Fig. 6
+
+
+def _time_scale(seconds_N: np.ndarray) -> tuple[float, str]:
+    top = float(np.max(seconds_N))
+    if top >= 2 * 3600:
+        return 3600.0, "h"
+    if top >= 2 * 60:
+        return 60.0, "min"
+    return 1.0, "s"
+
+
+def fig6_hidden_units(n_units, train_rms, val_rms, path, seconds=None, *, ylabel: str = "RMS error (m/s²)") -> Path:
+    """Fig. 6: training and validation RMS against the number of hidden units N (log x), with training time."""
+    n_N = _finite("n_units", n_units)
+    if np.any(n_N <= 0):
+        raise ValueError("n_units: must be positive for a log axis")
+    train_N = _finite("train_rms", train_rms)
+    val_N = _finite("val_rms", val_rms)
+    _same_length("n_units", n_N, "train_rms", train_N)
+    _same_length("n_units", n_N, "val_rms", val_N)
+    order = np.argsort(n_N)
+    n_N, train_N, val_N = n_N[order], train_N[order], val_N[order]
+
+    fig = _figure(7.5, 4.5)
+    ax = fig.subplots()
+    colour = model_colour("relu-net")
+    handles = ax.plot(n_N, train_N, color=colour, marker="o", linestyle="--", label="training set")
+    handles += ax.plot(n_N, val_N, color=colour, marker="s", linestyle="-", linewidth=2.0, label="validation set")
+    best = int(np.argmin(val_N))
+    # Text leans toward the middle of the axis so it never runs into the right-hand (time) axis.
+    right_half = best >= n_N.size / 2
+    ax.annotate(
+        f"best validation: {val_N[best]:.2f} at N = {int(n_N[best])}",
+        (n_N[best], val_N[best]),
+        xytext=(-12 if right_half else 12, 22),
+        textcoords="offset points",
+        ha="right" if right_half else "left",
+        fontsize=8,
+        bbox={"boxstyle": "round", "facecolor": "white", "edgecolor": "0.7"},
+        arrowprops={"arrowstyle": "->", "color": "0.3", "relpos": (1.0 if right_half else 0.0, 0.0)},
+    )
+    ax.set_xscale("log")
+    ax.set_xticks(n_N)
+    ax.set_xticklabels([f"{int(n)}" for n in n_N], rotation=0 if n_N.size <= 8 else 45, fontsize=8)
+    ax.minorticks_off()
+    ax.set_xlabel("number of hidden units N (log scale)")
+    ax.set_ylabel(ylabel)
+    ax.margins(y=0.15)
+    _style_axes(ax)
+    if seconds is not None:
+        sec_N = _finite("seconds", seconds)
+        _same_length("n_units", n_N, "seconds", sec_N)
+        scale, unit = _time_scale(sec_N)
+        tax = ax.twinx()
+        handles += tax.plot(
+            n_N, sec_N[order] / scale, color="0.45", marker="^", linestyle=":", label=f"training time ({unit})"
+        )
+        tax.set_ylabel(f"training time per point ({unit})", color="0.35")
+        tax.set_ylim(bottom=0.0)
+        # The twin is drawn after ax by default; lift ax so the error curves and the note stay on top.
+        ax.set_zorder(tax.get_zorder() + 1)
+        ax.patch.set_visible(False)
+    ax.set_title("ReLU Network Model: error against number of hidden units")
+    # One legend for both y axes, outside so neither family of curves is covered.
+    fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), fontsize=8, frameon=False)
+    return _save(fig, path)
+
+
+# -------------------------------------------------------------------------------------------------- Fig. 7
+
+
+def _normalise_units(act_TxU: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each unit scaled to [0, 1]; zero activity stays at 0 for ReLU outputs. Returns (scaled, zero level)."""
+    lo_U = np.minimum(act_TxU.min(axis=0), 0.0)  # anchor at zero so "inactive" is the same level for all units
+    span_U = act_TxU.max(axis=0) - lo_U
+    span_U = np.where(span_U > 0.0, span_U, 1.0)  # a unit silent along the whole trajectory stays flat at 0
+    return (act_TxU - lo_U) / span_U, -lo_U / span_U
+
+
+def fig7_activations(t_s, activations_TxU, path, *, max_units: int = 12, seed: int = 0) -> Path:
+    """Fig. 7: normalised activations of a subset of hidden units along one trajectory, offset, with zero lines."""
+    t_T = _finite("t_s", t_s)
+    act_TxU = _finite("activations_TxU", activations_TxU, ndim=2)
+    if act_TxU.shape[0] != t_T.size:
+        raise ValueError(f"activations_TxU has {act_TxU.shape[0]} time steps but t_s has {t_T.size}")
+    n_units = act_TxU.shape[1]
+    if n_units > max_units:
+        # A random subset as in the paper; a fixed seed so the figure is the same on every run.
+        units = np.sort(np.random.default_rng(seed).choice(n_units, size=max_units, replace=False))
+    else:
+        units = np.arange(n_units)
+    scaled_TxK, zero_K = _normalise_units(act_TxU[:, units])
+
+    spacing = 1.25
+    fig = _figure(9.0, 0.55 * units.size + 1.5)
+    ax = fig.subplots()
+    colour = model_colour("relu-net")
+    for k in range(units.size):
+        offset = spacing * (units.size - 1 - k)  # first unit on top
+        ax.plot(
+            t_T,
+            offset + scaled_TxK[:, k],
+            color=colour,
+            linewidth=1.2,
+            label="normalised activation" if k == 0 else None,
+        )
+        # Dashed and drawn on top so the zero line stays visible where the unit is silent.
+        ax.axhline(
+            offset + zero_K[k],
+            color="#009E73",
+            linewidth=0.9,
+            linestyle=(0, (4, 3)),
+            zorder=3,
+            label="zero activity" if k == 0 else None,
+        )
+    ax.set_yticks(spacing * np.arange(units.size))
+    ax.set_yticklabels([f"unit {u}" for u in units[::-1]], fontsize=8)
+    ax.set_ylim(-0.3, spacing * (units.size - 1) + 1.3)
+    ax.set_xlim(t_T[0], t_T[-1])
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("hidden unit (activation scaled to [0, 1], offset)")
+    ax.set_title(f"Activations of {units.size} of {n_units} hidden units along a test trajectory")
+    fig.legend(loc="outside lower center", fontsize=8, ncols=2, frameon=False)
+    ax.grid(True, axis="x", alpha=0.3)
+    return _save(fig, path)
+
+
+# ------------------------------------------------------------------------------------ horizon / rollout
+
+
+def _curves(xs, ys: Mapping[str, np.ndarray], path, *, xlabel: str, ylabel: str, title: str) -> Path:
+    """Shared line plot: one curve per model; a 2-D [S, H] array is drawn as mean with a ±1 std band over S."""
+    x_H = _finite("horizons_s", xs)
+    if len(ys) == 0:
+        raise ValueError(f"{title}: no models given")
+    fig = _figure(7.0, 4.5)
+    ax = fig.subplots()
+    for model in _ordered(ys):
+        y = _finite(f"results[{model!r}]", ys[model], ndim=(1, 2))
+        _same_length("horizons_s", x_H, f"results[{model!r}]", y)
+        colour = model_colour(model)
+        if y.ndim == 2:
+            mean_H, std_H = y.mean(axis=0), y.std(axis=0)
+            ax.fill_between(x_H, mean_H - std_H, mean_H + std_H, color=colour, alpha=0.2, linewidth=0)
+            label = f"{display_name(model)} (mean ± std, {y.shape[0]} seeds)"
+        else:
+            mean_H, label = y, display_name(model)
+        ax.plot(x_H, mean_H, color=colour, marker=model_marker(model), markersize=5, label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.set_ylim(bottom=0.0)
+    ax.legend(fontsize=8, framealpha=0.9)
+    _style_axes(ax)
+    return _save(fig, path)
+
+
+def horizon_sweep(horizons_s, results: Mapping[str, np.ndarray], path, ylabel: str) -> Path:
+    """RMS error against history horizon H (s) for several models; `ylabel` should carry the unit."""
+    return _curves(
+        horizons_s,
+        results,
+        path,
+        xlabel="history horizon H (s)",
+        ylabel=ylabel,
+        title="Prediction error against history horizon H",
+    )
+
+
+def rollout_error(horizons_s, errors: Mapping[str, np.ndarray], path, quantity: str = "v", unit: str = "m/s") -> Path:
+    """Multi-step (simulated) rollout RMS error in `quantity` against prediction horizon (s), one curve per model."""
+    return _curves(
+        horizons_s,
+        errors,
+        path,
+        xlabel="prediction horizon (s)",
+        ylabel=f"rollout RMS error in {quantity} ({unit})",
+        title=f"Multi-step rollout error in {quantity}",
+    )
