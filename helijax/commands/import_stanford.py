@@ -1,12 +1,50 @@
-"""`helijax import-stanford`: import Stanford helicopter logs into a helijax data set (issue 4)."""
+"""`helijax import-stanford SRC --out DIR`: Stanford helicopter logs -> a helijax data set (issue 4).
 
-from helijax.errors import HelijaxError
+Flags only; the work is :func:`helijax.data.stanford.import_to_dataset`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
 
 
 def register(sub):
-    p = sub.add_parser("import-stanford", help="import Stanford helicopter logs into a helijax data set (issue 4)")
+    p = sub.add_parser(
+        "import-stanford",
+        help="import Stanford helicopter logs into a helijax data set (issue 4)",
+        description="Parse one directory per flight (smoother.txt, controls.txt), compute f̃ with the "
+        "Eq. 1 inverse at 100 Hz, decimate to --rate with an anti-alias filter and write 10 s parts. "
+        "Layout and rules: data_specs/stanford.md.",
+    )
+    p.add_argument("src", metavar="SRC", help="directory of flight directories (or one flight directory)")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset directory to write (atomically)")
+    p.add_argument("--skip-bad-rows", action="store_true", help="drop malformed rows (reported) instead of failing")
+    p.add_argument("--rate", type=float, default=50.0, help="model rate in Hz after decimation (default 50)")
+    p.add_argument("--part-seconds", type=float, default=10.0, help="part length in s (default 10)")
+    p.add_argument("--velocity-frame", choices=("world", "body", "auto"), default="world",
+                   help="frame of the logged velocity columns (default world NED; auto follows the evidence)")
+    p.add_argument("--rate-frame", choices=("body", "world", "auto"), default="body",
+                   help="frame of the logged angular-rate columns (default body; auto follows the evidence)")
+    p.add_argument("--gap-seconds", type=float, default=None,
+                   help="split the state log at time steps longer than this (s; default 0.015)")
+    p.add_argument("--idle-seconds", type=float, default=None,
+                   help="always drop this much at the start of each flight (s; default 10)")
     p.set_defaults(run=run)
 
 
 def run(args):
-    raise HelijaxError("'import-stanford' is not implemented yet")
+    from helijax.data import stanford
+
+    overrides = {"velocity_frame": args.velocity_frame, "rate_frame": args.rate_frame}
+    if args.gap_seconds is not None:
+        overrides["gap_threshold_s"] = args.gap_seconds
+    if args.idle_seconds is not None:
+        overrides["idle_skip_s"] = args.idle_seconds
+    config = dataclasses.replace(stanford.ImportConfig(), **overrides)
+    parts, report = stanford.import_to_dataset(
+        args.src, args.out, rate_hz=args.rate, part_s=args.part_seconds,
+        skip_bad_rows=args.skip_bad_rows, config=config, progress=True,
+    )
+    print(report.summary())
+    print(f"wrote {args.out}: {parts.num_parts} parts, maneuvers {', '.join(parts.maneuver_names)}")
+    return 0

@@ -1,0 +1,355 @@
+"""Tests of the Stanford log loader (issue 4): round trip, frame checks, time handling, bad input."""
+
+import dataclasses
+import os
+import re
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from helijax import cli, dynamics
+from helijax.data import load_dataset, pipeline, stanford
+from helijax.data.stanford import ImportConfig, LogFormatError
+
+IDLE_S = 12.0  # s of ground idle the writer puts before each flight
+T_START = 1000.0  # s, log clock at the first row (Stanford logs do not start at 0)
+
+
+# --------------------------------------------------------------------------- round trip on toy flights
+
+
+@pytest.fixture(scope="module")
+def toy_root(toy_parts, tmp_path_factory):
+    """Three 4 s toy flights (Eq. 1 with known f) written in the Stanford layout."""
+    root = tmp_path_factory.mktemp("stanford")
+    stanford.write_stanford_dataset(toy_parts.select([0, 1, 2]), root, idle_s=IDLE_S, t_start=T_START)
+    return str(root)
+
+
+@pytest.fixture(scope="module")
+def imported_100(toy_root):
+    """The toy flights imported without decimation, in 1 s parts (the toy flights are 4 s long)."""
+    return stanford.import_flights(toy_root, rate_hz=100.0, part_s=1.0)
+
+
+def _toy_index(parts, p, rate_in=100.0):
+    """Flight number and toy sample index of every sample of imported part ``p``."""
+    flight = int(parts.source[p].split("/")[0].rsplit("_", 1)[1])
+    return flight, np.round((parts.t[p] - IDLE_S) * rate_in).astype(int)
+
+
+def test_round_trip_gives_the_true_f_at_100hz(toy_parts, imported_100):
+    parts, report = imported_100
+    assert parts.num_parts == 9  # 3 flights × 3 whole seconds after the take-off rule
+    err_obs, err_true = [], []
+    for p in range(parts.num_parts):
+        k, idx = _toy_index(parts, p)
+        # the same Eq. 1 inverse on the in-memory states: only ASCII (10 digits) and float32 rounding differ
+        err_obs.append(np.abs(parts.f_obs[p, 1:-1] - toy_parts.f_obs[k, idx[1:-1]]).max())
+        err_true.append(parts.f_obs[p] - toy_parts.f_true[k, idx])
+        np.testing.assert_allclose(parts.v[p], toy_parts.v[k, idx], atol=1e-5)  # body frame recovered
+        np.testing.assert_allclose(parts.w[p], toy_parts.w[k, idx], atol=1e-5)
+        np.testing.assert_allclose(parts.u[p], toy_parts.u[k, idx], atol=1e-6)
+    assert max(err_obs) < 2e-3
+    # against the true f the centred difference adds O(dt²) error: at dt = 10 ms it is a few mm/s²,
+    # under 1 % of the RMS of f; 0.02 m/s² (rad/s²) leaves margin for the float32 arithmetic.
+    rms = np.sqrt(np.mean(np.concatenate(err_true) ** 2, axis=0))
+    assert np.all(rms < 0.02), rms
+    assert np.all(rms < 0.01 * np.sqrt(np.mean(toy_parts.f_true**2, axis=(0, 1))) + 1e-2)
+
+
+def test_round_trip_at_50hz_matches_filtered_true_f(toy_parts, toy_root):
+    parts, report = stanford.import_flights(toy_root, rate_hz=50.0, part_s=1.0)
+    taps = pipeline.anti_alias_taps(2)
+    delay = parts.meta["anti_alias_delay_s"]
+    assert delay == pytest.approx(0.08)  # 17 taps at 100 Hz: (17 − 1) / 2 samples
+    filtered = signal.lfilter(taps, 1.0, np.asarray(toy_parts.f_true, np.float64), axis=1)
+    errs = []
+    for p in range(parts.num_parts):
+        flight = int(parts.source[p].split("/")[0].rsplit("_", 1)[1])
+        # the output sample at t (shifted back by the delay) is the filter output at raw time t + delay
+        idx = np.round((parts.t[p] + delay - IDLE_S) * 100.0).astype(int)
+        seg_start = int(round((float(report.flights[flight].idle_dropped_s) - IDLE_S) * 100))
+        ok = idx - seg_start >= len(taps) + 1  # away from the segment's one-sided first sample
+        errs.append((parts.f_obs[p] - filtered[flight, idx])[ok])
+    rms = np.sqrt(np.mean(np.concatenate(errs) ** 2, axis=0))
+    assert np.all(rms < 0.02), rms
+    assert parts.rate_hz == 50.0 and parts.t.shape[1] == 50
+
+
+def test_labels_sources_and_report(toy_parts, imported_100):
+    parts, report = imported_100
+    assert parts.maneuver_names == ("toy_a", "toy_b", "toy_c")  # trailing "_000" stripped
+    assert [parts.maneuver_names[m] for m in parts.maneuver[:3]] == ["toy_a"] * 3
+    assert re.fullmatch(r"toy_a_000/\d+\.\d\d", parts.source[0])
+    assert all(f.idle_dropped_s >= 12.0 for f in report.flights)  # idle start never modelled
+    assert report.total("parts") == 9 and report.total("remainders") == 3
+    assert 0.0 < report.total("remainder_s") < 3.0
+    assert report.total("smoother_rows") == 3 * (1200 + 400)
+    text = report.summary()
+    assert "parts: 9" in text and "v_world=" in text and "w_body=" in text
+
+
+def test_saved_dataset_round_trips(toy_root, tmp_path):
+    out = tmp_path / "ds"
+    parts, _ = stanford.import_to_dataset(toy_root, out, rate_hz=50.0, part_s=1.0)
+    back = load_dataset(out)
+    np.testing.assert_allclose(back.f_obs, parts.f_obs)
+    assert back.source == parts.source
+    assert back.meta["import_report"]["flights"][0]["name"] == "toy_a_000"
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def test_frame_evidence_on_the_documented_layout(imported_100):
+    ev = imported_100[1].evidence()
+    assert ev["v_world"] < 1e-3 < 0.3 < ev["v_body"]
+    assert ev["a_world"] < 1e-3 < 0.3 < ev["a_body"]
+    assert ev["w_body"] < 1e-2 < 0.3 < ev["w_world"]
+    assert not any(f.warnings for f in imported_100[1].flights)
+
+
+@pytest.fixture(scope="module")
+def swapped_root(toy_parts, tmp_path_factory):
+    """One toy flight written with body-frame velocity and world-frame rates (the other hypotheses)."""
+    root = tmp_path_factory.mktemp("swapped")
+    stanford.write_stanford_dataset(toy_parts.select([0]), root, idle_s=IDLE_S, velocity_frame="body",
+                                    rate_frame="world")
+    return str(root)
+
+
+def test_wrong_frames_are_reported(swapped_root):
+    _, report = stanford.import_flights(swapped_root, rate_hz=100.0, part_s=1.0)
+    warnings = report.flights[0].warnings
+    assert len(warnings) == 2
+    assert "body-frame v" in warnings[0] and "--velocity-frame body" in warnings[0]
+    assert "world-frame w" in warnings[1] and "--rate-frame world" in warnings[1]
+
+
+def test_auto_frames_recover_body_states(toy_parts, swapped_root):
+    cfg = ImportConfig(velocity_frame="auto", rate_frame="auto")
+    parts, report = stanford.import_flights(swapped_root, rate_hz=100.0, part_s=1.0, config=cfg)
+    assert (report.flights[0].velocity_frame, report.flights[0].rate_frame) == ("body", "world")
+    k, idx = _toy_index(parts, 0)
+    np.testing.assert_allclose(parts.v[0], toy_parts.v[k, idx], atol=1e-5)
+    np.testing.assert_allclose(parts.w[0], toy_parts.w[k, idx], atol=1e-5)
+
+
+# --------------------------------------------------------------------------- time handling
+
+
+def test_segments_split_at_gaps_and_invalid_rows():
+    t = np.arange(10) * 0.01
+    t[6:] += 0.05  # a 60 ms step between rows 5 and 6
+    valid = np.ones(10, bool)
+    valid[2] = False
+    assert stanford.segments(t, valid, 0.015) == [(0, 2), (3, 6), (6, 10)]
+
+
+def test_hold_controls_never_uses_a_later_sample():
+    t_c = np.array([0.0, 0.1, 0.2])
+    u = np.arange(12.0).reshape(3, 4)
+    held, age = stanford.hold_controls(np.array([-0.05, 0.0, 0.15, 0.3]), t_c, u)
+    np.testing.assert_array_equal(held[1:, 0], [0.0, 4.0, 8.0])
+    np.testing.assert_allclose(age, [np.inf, 0.0, 0.05, 0.1])
+
+
+def test_airborne_start_rule():
+    cfg = ImportConfig()
+    t = np.arange(0, 20, 0.01)
+    z = np.where(t > 14.0, -(t - 14.0), 0.0)  # climbs (NED z decreases) from 14 s
+    v = np.zeros((t.size, 3))
+    i = stanford.airborne_start(t, z, v, cfg)
+    assert t[i] == pytest.approx(14.31, abs=0.011)  # 0.3 m above ground
+    v[1200, 0] = 1.0  # moving at 12 s: off the ground by speed
+    assert t[stanford.airborne_start(t, z, v, cfg)] == pytest.approx(12.0)
+    v[500, 0] = 1.0  # movement inside the 10 s idle window does not count
+    assert t[stanford.airborne_start(t, z, v, cfg)] == pytest.approx(12.0)
+
+
+def test_a_state_gap_splits_and_no_part_crosses_it(toy_parts, tmp_path):
+    stanford.write_stanford_dataset(toy_parts.select([3]), tmp_path, idle_s=IDLE_S)
+    path = tmp_path / "toy_a_000" / "smoother.txt"
+    lines = path.read_text().splitlines(keepends=True)
+    gap = slice(1200 + 150, 1200 + 180)  # drop 0.3 s in the middle of the flight (radio link)
+    path.write_text("".join(lines[: gap.start] + lines[gap.stop :]))
+    parts, report = stanford.import_flights(tmp_path, rate_hz=100.0, part_s=1.0)
+    assert report.flights[0].gaps == 1 and report.flights[0].segments == 2
+    gap_t = (IDLE_S + 1.5, IDLE_S + 1.8)
+    for p in range(parts.num_parts):
+        assert parts.t[p, -1] < gap_t[0] or parts.t[p, 0] > gap_t[1] - 1e-6
+        assert np.all(np.diff(parts.t[p]) == pytest.approx(0.01))
+
+
+def test_slow_control_log_is_held(toy_parts, tmp_path):
+    stanford.write_stanford_dataset(toy_parts.select([4]), tmp_path, idle_s=IDLE_S, control_every=4)
+    parts, report = stanford.import_flights(tmp_path, rate_hz=100.0, part_s=1.0)
+    assert parts.num_parts == 3 and report.total("controls_rows") == 400
+    _, idx = _toy_index(parts, 0)
+    np.testing.assert_allclose(parts.u[0], toy_parts.u[4, idx - idx % 4], atol=1e-6)  # last logged value
+
+
+# --------------------------------------------------------------------------- bad input (hand-written files)
+
+
+def _row(t, q=(0.0, 0.0, 0.0, 1.0), v=(0.0, 0.0, 0.0), tag="0"):
+    """One smoother.txt line: tag, t, r, q (x y z w), v, ω, a, α, euler."""
+    vals = [t, 0.0, 0.0, -1.0, *q, *v] + [0.0] * 12
+    return " ".join([tag] + [f"{x:.6f}" for x in vals])
+
+
+def _flight(root, smoother=None, controls=None, n=30):
+    """A hand-written 0.3 s flight at 100 Hz (controls at 50 Hz); lines may be replaced by the caller."""
+    d = os.path.join(root, "hover1")
+    os.makedirs(d, exist_ok=True)
+    sm = smoother or [_row(0.01 * i, v=(1.5, 0.0, 0.0)) for i in range(n)]
+    ct = controls or [f"0 {0.02 * i:.6f} 0.1 0.2 0.3 0.4" for i in range(n // 2 + 1)]
+    for name, lines in (("smoother.txt", sm), ("controls.txt", ct)):
+        with open(os.path.join(d, name), "w") as fh:
+            fh.write("\n".join(lines) + "\n")
+    return d
+
+
+QUICK = ImportConfig(idle_skip_s=0.0, ground_window_s=0.0)  # hand-written files have no idle start
+
+
+def _lines(n=30):
+    return [_row(0.01 * i, v=(1.5, 0.0, 0.0)) for i in range(n)]
+
+
+def _expect(tmp_path, match, smoother=None, controls=None, file="smoother.txt"):
+    _flight(tmp_path, smoother, controls)
+    with pytest.raises(LogFormatError) as e:
+        stanford.import_flights(tmp_path, part_s=0.1, config=QUICK)
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert re.fullmatch(rf".*hover1/{file}:{match}", msg), msg
+    return msg
+
+
+def test_hand_written_flight_imports(tmp_path):
+    _flight(tmp_path)
+    parts, report = stanford.import_flights(tmp_path, rate_hz=100.0, part_s=0.1, config=QUICK)
+    assert parts.num_parts == 3  # all 30 rows are airborne (speed 1.5 m/s): 3 parts of 10 samples
+    np.testing.assert_allclose(parts.u[0, 0], [0.1, 0.2, 0.3, 0.4])
+    # level flight at 1.5 m/s forward: f̃_v = −C12ᵀ g, i.e. the thrust that holds the weight
+    np.testing.assert_allclose(parts.f_obs[0], np.tile([0, 0, -dynamics.GRAVITY, 0, 0, 0], (10, 1)), atol=1e-4)
+
+
+def test_missing_file(tmp_path):
+    d = _flight(tmp_path)
+    os.remove(os.path.join(d, "controls.txt"))
+    with pytest.raises(LogFormatError, match=r"hover1/controls.txt: missing file$"):
+        stanford.import_flights(tmp_path, config=QUICK)
+
+
+def test_wrong_column_count(tmp_path):
+    sm = _lines()
+    sm[6] = sm[6].rsplit(" ", 1)[0]
+    _expect(tmp_path, r"7: expected 24 columns, found 23", smoother=sm)
+
+
+def test_non_numeric_token(tmp_path):
+    sm = _lines()
+    sm[4] = sm[4].replace("-1.000000", "-1.0o0", 1)
+    _expect(tmp_path, r"5: non-numeric token '-1.0o0' in column 4", smoother=sm)
+
+
+def test_text_record_tag_is_allowed(tmp_path):
+    _flight(tmp_path, smoother=[_row(0.01 * i, v=(1.5, 0, 0), tag="SMOOTH") for i in range(30)])
+    parts, _ = stanford.import_flights(tmp_path, rate_hz=100.0, part_s=0.1, config=QUICK)
+    assert parts.num_parts == 3
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "-inf"])
+def test_nan_inf(tmp_path, bad):
+    sm = _lines()
+    sm[9] = sm[9].replace(" 1.500000", f" {bad}", 1)
+    _expect(tmp_path, r"10: NaN/inf in column 9", smoother=sm)
+
+
+def test_empty_file(tmp_path):
+    _flight(tmp_path, controls=["", "   "])
+    # the default controls list is replaced by blank lines only
+    with pytest.raises(LogFormatError, match=r"hover1/controls.txt:1: empty file"):
+        stanford.import_flights(tmp_path, config=QUICK)
+
+
+def test_duplicate_timestamp(tmp_path):
+    sm = _lines()
+    sm[12] = _row(0.11, v=(1.5, 0, 0))
+    _expect(tmp_path, r"13: duplicate timestamp 0.110000 s .*", smoother=sm)
+
+
+def test_decreasing_timestamp(tmp_path):
+    sm = _lines()
+    sm[20] = _row(0.05, v=(1.5, 0, 0))
+    _expect(tmp_path, r"21: decreasing timestamp 0.050000 s .*", smoother=sm)
+
+
+def test_non_unit_quaternion(tmp_path):
+    sm = _lines()
+    sm[3] = _row(0.03, q=(0.0, 0.0, 0.5, 1.0), v=(1.5, 0, 0))
+    _expect(tmp_path, r"4: non-unit quaternion \(\|q\| = 1.11803\)", smoother=sm)
+
+
+def test_controls_do_not_cover_the_state_span(tmp_path):
+    ct = [f"0 {0.02 * i:.6f} 0.1 0.2 0.3 0.4" for i in range(8)]  # ends at 0.14 s, states at 0.29 s
+    msg = _expect(tmp_path, r"8: controls end at t = 0.140 s, before .* ends at t = 0.290 s .*", controls=ct,
+                  file="controls.txt")
+    assert "smoother.txt:30" in msg
+
+
+def test_error_line_numbers_count_blank_lines(tmp_path):
+    sm = _lines()
+    sm.insert(2, "")
+    sm[8] = sm[8].replace("1.500000", "nan", 1)
+    _expect(tmp_path, r"9: NaN/inf in column 9", smoother=sm)
+
+
+def test_skip_bad_rows_reports_what_and_where(tmp_path):
+    sm = _lines()
+    sm[4] = sm[4].rsplit(" ", 1)[0]
+    sm[9] = sm[9].replace("1.500000", "nan", 1)
+    sm[15] = _row(0.14, v=(1.5, 0, 0))
+    _flight(tmp_path, smoother=sm)
+    parts, report = stanford.import_flights(tmp_path, rate_hz=100.0, part_s=0.1, config=QUICK,
+                                            skip_bad_rows=True)
+    lines = [(os.path.basename(f), ln) for f, ln, _ in report.skipped]
+    assert lines == [("smoother.txt", 5), ("smoother.txt", 10), ("smoother.txt", 16)]
+    assert "skipped rows: 3" in report.summary() and "smoother.txt:16: duplicate timestamp" in report.summary()
+    assert report.flights[0].smoother_rows == 27
+
+
+def test_cli_error_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys):
+    sm = _lines()
+    sm[9] = sm[9].replace("1.500000", "nan", 1)
+    _flight(tmp_path / "src", smoother=sm)
+    out = tmp_path / "out"
+    rc = cli.main(["import-stanford", str(tmp_path / "src"), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert re.search(r"hover1/smoother.txt:10: NaN/inf in column 9$", err.strip())
+    assert not out.exists() and os.listdir(tmp_path) == ["src"]  # no half-written dataset, no temp dir
+
+
+def test_cli_imports_and_summarises(toy_root, tmp_path, capsys):
+    out = tmp_path / "ds"
+    rc = cli.main(["import-stanford", toy_root, "--out", str(out), "--rate", "50", "--part-seconds", "1"])
+    text = capsys.readouterr().out
+    assert rc == 0 and "flights: 3" in text and "frame evidence" in text
+    assert load_dataset(out).num_parts == 9
+
+
+def test_custom_column_map(tmp_path):
+    # a log with two extra trailing columns, read through an overridden table
+    _flight(tmp_path, smoother=[_row(0.01 * i, v=(1.5, 0, 0)) + " 7 7" for i in range(30)])
+    cols = dataclasses.replace(stanford.DEFAULT_COLUMNS,
+                               smoother=dataclasses.replace(stanford.DEFAULT_COLUMNS.smoother, width=26))
+    parts, _ = stanford.import_flights(tmp_path, rate_hz=100.0, part_s=0.1, config=QUICK, columns=cols)
+    assert parts.num_parts == 3
+    with pytest.raises(LogFormatError, match=r"smoother.txt:1: expected 24 columns, found 26"):
+        stanford.import_flights(tmp_path, config=QUICK)
