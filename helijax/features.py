@@ -85,7 +85,7 @@ def window(seq_PTF, index_E2, num_lags: int):
 def flat_window(seq_PTF, index_E2, num_lags: int):
     """The paper's ``p_t`` as flat rows ``[E, (K + 1) · F]`` (time-major: x_{t−K}, y_{t−K}, …)."""
     w = window(seq_PTF, index_E2, num_lags)
-    return w.reshape(w.shape[0], -1)
+    return w.reshape(w.shape[0], w.shape[1] * w.shape[2])  # explicit: E may be 0
 
 
 def at_index(seq_PTF, index_E2):
