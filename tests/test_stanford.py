@@ -353,3 +353,12 @@ def test_custom_column_map(tmp_path):
     assert parts.num_parts == 3
     with pytest.raises(LogFormatError, match=r"smoother.txt:1: expected 24 columns, found 26"):
         stanford.import_flights(tmp_path, config=QUICK)
+
+
+@pytest.mark.parametrize("argv, match", [(["--rate", "30"], "must divide the 100 Hz"),
+                                         (["--part-seconds", "0.011"], "not a whole number of samples")])
+def test_cli_rejects_bad_settings(tmp_path, capsys, argv, match):
+    _flight(tmp_path / "src")
+    rc = cli.main(["import-stanford", str(tmp_path / "src"), "--out", str(tmp_path / "out")] + argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and match in err and err.count("\n") == 1

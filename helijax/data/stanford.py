@@ -651,6 +651,19 @@ def _stack(pieces: list[dict], rate_hz: float, meta: dict) -> Parts:
                  maneuver_names=names, source=tuple(p["source"] for p in pieces), meta=meta)
 
 
+def _check_settings(rate_hz: float, part_s: float, config: ImportConfig) -> None:
+    """User-facing settings errors as :class:`HelijaxError` (one line, exit 2), before any work."""
+    for key, val in (("velocity_frame", config.velocity_frame), ("rate_frame", config.rate_frame)):
+        if val not in FRAMES:
+            raise HelijaxError(f"{key} must be one of {FRAMES}, got {val!r}")
+    factor = config.state_rate_hz / rate_hz if rate_hz > 0 else 0.0
+    if factor < 1 or abs(factor - round(factor)) > 1e-6:
+        raise HelijaxError(f"--rate {rate_hz:g} Hz must divide the {config.state_rate_hz:g} Hz state rate")
+    n = part_s * rate_hz
+    if n < 1 or abs(n - round(n)) > 1e-6:
+        raise HelijaxError(f"--part-seconds {part_s:g} s is not a whole number of samples at {rate_hz:g} Hz")
+
+
 def import_flights(src_dir, rate_hz: float = 50.0, part_s: float = 10.0, skip_bad_rows: bool = False,
                    columns: StanfordColumns = DEFAULT_COLUMNS, config: ImportConfig = ImportConfig(),
                    progress: bool = False) -> tuple[Parts, ImportReport]:
@@ -667,9 +680,7 @@ def import_flights(src_dir, rate_hz: float = 50.0, part_s: float = 10.0, skip_ba
       ``(parts, report)``: parts at ``rate_hz`` with f̃ (Eq. 1 inverse at the
       state rate, then filtered like every other channel) and body-frame v, ω.
     """
-    for key, val in (("velocity_frame", config.velocity_frame), ("rate_frame", config.rate_frame)):
-        if val not in FRAMES:
-            raise HelijaxError(f"{key} must be one of {FRAMES}, got {val!r}")
+    _check_settings(rate_hz, part_s, config)
     src_dir = os.fspath(src_dir)
     flights = find_flights(src_dir)
     if progress:
