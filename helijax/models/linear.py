@@ -1,0 +1,319 @@
+"""Closed-form baselines of Section III, and the extended Linear Lag of Section V-E.
+
+Every model here is ``f = φ(p_t) C``: a fixed design map φ of the window of
+per-sample features (``[E, W, 15]``, oldest row first, row W − 1 is time t)
+and a coefficient matrix ``C [D, 6]`` fitted by least squares (Eq. 2), all six
+components in one multi-right-hand-side solve.
+
+  linear-accel       Eq. 3   f = P x_t + Q y_t
+  linear-lag         Eq. 4   f = P x_t + Σ_{i=0..K} Q_i y_{t−i}
+  quadratic-lag      Eq. 5   f = P β(x_t) + Σ_{i=0..K} Q_i β(y_{t−i})
+  linear-lag-states  V-E     Eq. 4 + Σ_{j=1..K} R_j [v ω]_{t−j}
+
+Design columns are laid out block by block (:func:`blocks`): lag blocks are
+*newest first*, so block ``Q_i`` multiplies ``y_{t−i}``. β (Eq. 5) is applied
+to ``[v ω]`` and to the controls; the constant of x is kept once, since
+β(1) = [1, 1, 0] would repeat the bias column.
+
+With ``y = [u u̇]`` and u̇ a backward difference (features.py), u̇_{t−i} for
+i < K is exactly (u_{t−i} − u_{t−i−1}) / dt: lag designs built from real
+windows are rank-deficient by 4K. The fit detects this from the conditioning
+of the scaled normal equations and returns the minimum-norm solution; the
+predictions are unaffected, but the individual Q_i are then not unique.
+
+Axis legend: E examples, W window rows (K + 1), K lags, D design columns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+
+from helijax import features
+from helijax.errors import HelijaxError
+from helijax.models import ModelSpec, pad_chunk, predict_split
+
+VW = slice(0, 6)  # [v ω] inside a per-sample row
+ONE = 6  # the constant 1 of x
+Y = slice(features.X_SIZE, features.XY_SIZE)  # y = [u u̇]
+PARAMS_NPZ = "params.npz"
+PARAMS_JSON = "params.json"
+FORMAT_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearConfig:
+    """Fit settings for the closed-form models (defaults reproduce the paper: plain least squares)."""
+
+    horizon_s: float | None = None  # lag horizon H [s]; None = the data's (Prepared.horizon_s); ≤ it
+    ridge: float = 0.0  # Tikhonov weight on coefficients of unit-RMS columns (dimensionless); 0 = none
+    chunk_examples: int = 8192  # examples per jitted design chunk (memory only, not results)
+    max_cond: float = 1e10  # scaled XᵀX condition number above which Cholesky gives way to lstsq
+    rcond: float = 1e-10  # lstsq cut-off on eigenvalues of scaled XᵀX (≈ 1e-5 on singular values of X)
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearParams:
+    """Fitted coefficients ``coef [D, 6]`` (f = φ(p_t) coef) and static metadata."""
+
+    coef: np.ndarray  # [D, 6] float64
+    model: str  # one of DESIGNS
+    num_lags: int  # K the design reads (window rows K + 1); 0 for linear-accel
+    rate_hz: float  # sample rate the model was fitted at, Hz
+    info: tuple = ()  # ((key, value), ...) fit diagnostics, hashable so params stay a jit-friendly pytree
+
+    def info_dict(self) -> dict:
+        return dict(self.info)
+
+
+jax.tree_util.register_dataclass(
+    LinearParams, data_fields=["coef"], meta_fields=["model", "num_lags", "rate_hz", "info"]
+)
+
+
+# ---------------------------------------------------------------- design maps
+
+
+def _newest_first(a_EWk):
+    """Flatten a window's rows newest first: block i of the result is row t − i."""
+    return a_EWk[:, ::-1].reshape(a_EWk.shape[0], -1)
+
+
+def design_linear_accel(win_EWx15):
+    """Eq. 3 regressors ``[x_t, y_t]`` (15 columns; x_t carries the constant)."""
+    return win_EWx15[:, -1, :]
+
+
+def design_linear_lag(win_EWx15):
+    """Eq. 4 regressors ``[x_t, y_t, y_{t−1}, …, y_{t−K}]`` (7 + 8 (K + 1) columns)."""
+    return jnp.concatenate([win_EWx15[:, -1, : features.X_SIZE], _newest_first(win_EWx15[:, :, Y])], axis=-1)
+
+
+def design_quadratic_lag(win_EWx15):
+    """Eq. 5 regressors ``[1, β([v ω]_t), β(y_t), …, β(y_{t−K})]`` (19 + 24 (K + 1) columns)."""
+    x_t = win_EWx15[:, -1]
+    return jnp.concatenate(
+        [x_t[:, ONE : ONE + 1], features.beta(x_t[:, VW]), _newest_first(features.beta(win_EWx15[:, :, Y]))], axis=-1
+    )
+
+
+def design_linear_lag_states(win_EWx15):
+    """Extended Linear Lag (Section V-E): Eq. 4 plus ``[v ω]_{t−1}, …, [v ω]_{t−K}`` (+6 K columns)."""
+    past_vw = win_EWx15[:, :-1, VW]  # rows t−K … t−1
+    return jnp.concatenate([design_linear_lag(win_EWx15), _newest_first(past_vw)], axis=-1)
+
+
+DESIGNS = {
+    "linear-accel": design_linear_accel,
+    "linear-lag": design_linear_lag,
+    "quadratic-lag": design_quadratic_lag,
+    "linear-lag-states": design_linear_lag_states,
+}
+
+
+def blocks(model: str, num_lags: int) -> tuple[tuple[str, int], ...]:
+    """Design column blocks ``(name, width)`` in order: P, then Q_0 … Q_K (and R_1 … R_K)."""
+    K = num_lags
+    if model == "linear-accel":
+        return (("P", features.X_SIZE), ("Q_0", features.Y_SIZE))
+    if model == "quadratic-lag":
+        return (("P", 1 + 3 * 6),) + tuple((f"Q_{i}", 3 * features.Y_SIZE) for i in range(K + 1))
+    lag = (("P", features.X_SIZE),) + tuple((f"Q_{i}", features.Y_SIZE) for i in range(K + 1))
+    if model == "linear-lag":
+        return lag
+    if model == "linear-lag-states":
+        return lag + tuple((f"R_{j}", 6) for j in range(1, K + 1))
+    raise HelijaxError(f"unknown closed-form model '{model}' (known: {', '.join(DESIGNS)})")
+
+
+def coefficient_blocks(params: LinearParams) -> dict[str, np.ndarray]:
+    """The paper's matrices by name, each ``[6, width]`` (e.g. ``Q_i`` multiplies y_{t−i} or β(y_{t−i}))."""
+    out, start = {}, 0
+    for name, width in blocks(params.model, params.num_lags):
+        out[name] = np.asarray(params.coef[start : start + width]).T
+        start += width
+    return out
+
+
+def predict_window(params: LinearParams, win_EWx15):
+    """``f = φ(p_t) C`` on windows ``[E, W, 15]`` (W ≥ K + 1; the trailing K + 1 rows are used) -> ``[E, 6]``."""
+    need = params.num_lags + 1
+    if win_EWx15.shape[1] < need:
+        raise ValueError(f"{params.model} needs windows of {need} samples, got {win_EWx15.shape[1]}")
+    design = DESIGNS[params.model](win_EWx15[:, win_EWx15.shape[1] - need :])
+    return design @ jnp.asarray(params.coef).astype(design.dtype)
+
+
+# ---------------------------------------------------------------- fitting
+
+
+def _design_and_targets(model, num_lags, xy_PTF, f_PT6, index_C2, split_lags):
+    win = features.window(xy_PTF, index_C2, split_lags)[:, split_lags - num_lags :]
+    return DESIGNS[model](win), features.at_index(f_PT6, index_C2)
+
+
+_design_and_targets_jit = jax.jit(_design_and_targets, static_argnums=(0, 1, 5))
+
+
+def normal_equations(model: str, num_lags: int, split, chunk: int = 8192):
+    """Accumulate ``XᵀX [D, D]``, ``XᵀY [D, 6]``, ``YᵀY`` diagonal ``[6]`` in float64 over chunks.
+
+    Design rows are built by jit in float32 chunk by chunk (X never exists
+    whole), then accumulated in float64 so 300 000 rows lose no precision.
+    Returns ``(G, B, yy, n)``.
+    """
+    index = np.asarray(split.index)
+    n = index.shape[0]
+    if n == 0:
+        raise HelijaxError(f"no training examples with a window of {num_lags + 1} samples")
+    chunk = min(chunk, n)
+    G = B = yy = None
+    for start in range(0, n, chunk):
+        idx, m = pad_chunk(index[start : start + chunk], chunk)
+        X, Yc = _design_and_targets_jit(model, num_lags, split.xy, split.f, idx, split.num_lags)
+        X, Yc = np.asarray(X, np.float64)[:m], np.asarray(Yc, np.float64)[:m]
+        if G is None:
+            G, B, yy = np.zeros((X.shape[1],) * 2), np.zeros((X.shape[1], Yc.shape[1])), np.zeros(Yc.shape[1])
+        G += X.T @ X
+        B += X.T @ Yc
+        yy += np.sum(Yc * Yc, axis=0)
+    return G, B, yy, n
+
+
+def solve_normal_equations(G, B, n, ridge=0.0, max_cond=1e10, rcond=1e-10):
+    """Least-squares coefficients from ``XᵀX``, ``XᵀY`` (float64) -> ``(C [D, 6], info)``.
+
+    Columns are scaled to unit RMS first (the bias, velocities and squared
+    control rates differ by orders of magnitude). Cholesky when the scaled
+    system is well conditioned; otherwise lstsq with an explicit cut-off,
+    i.e. the minimum-norm solution — never a silent default ``rcond``.
+    """
+    scale = np.sqrt(np.diag(G) / n)
+    scale = np.where(scale > 0, scale, 1.0)  # an all-zero column gets coefficient 0 via the fallback
+    Gs = G / n / np.outer(scale, scale) + ridge * np.eye(G.shape[0])
+    Bs = B / n / scale[:, None]
+    eig = np.linalg.eigvalsh(Gs)
+    cond = float(eig[-1] / eig[0]) if eig[0] > 0 else float("inf")
+    solver, Cs = "cholesky", None
+    if cond <= max_cond:
+        try:
+            Cs = scipy.linalg.cho_solve(scipy.linalg.cho_factor(Gs), Bs)
+        except np.linalg.LinAlgError:
+            Cs = None
+    if Cs is None:
+        solver = "lstsq"
+        Cs, _, _, _ = scipy.linalg.lstsq(Gs, Bs, cond=rcond, lapack_driver="gelsd")
+    rank = int(np.sum(eig > rcond * eig[-1]))
+    info = {"solver": solver, "cond": min(cond, 1e300), "rank": rank, "columns": int(G.shape[0])}
+    return Cs / scale[:, None], info
+
+
+def train_rms(G, B, yy, n, C) -> np.ndarray:
+    """Per-component training RMS from the accumulated sums (no second pass over the data)."""
+    sse = yy - 2.0 * np.sum(C * B, axis=0) + np.sum(C * (G @ C), axis=0)
+    return np.sqrt(np.maximum(sse, 0.0) / n)
+
+
+def model_lags(model: str, prepared, config: LinearConfig) -> int:
+    """K the design reads: 0 for Eq. 3, else H · rate from the config (or the data's horizon)."""
+    if model == "linear-accel":
+        return 0
+    if config.horizon_s is None:
+        return prepared.num_lags
+    try:
+        k = features.lags_for(config.horizon_s, prepared.rate_hz)
+    except ValueError as e:
+        raise HelijaxError(str(e)) from None
+    if k > prepared.num_lags:
+        raise HelijaxError(f"horizon {config.horizon_s} s exceeds the data's window of {prepared.horizon_s} s")
+    return k
+
+
+def fit(prepared, config: LinearConfig | None = None, key=None, *, model: str) -> LinearParams:
+    """Least-squares fit (Eq. 2) of ``model`` on ``prepared.splits["train"]``; ``key`` is ignored."""
+    config = config or LinearConfig()
+    t0 = time.perf_counter()
+    K = model_lags(model, prepared, config)
+    G, B, yy, n = normal_equations(model, K, prepared.splits["train"], config.chunk_examples)
+    C, info = solve_normal_equations(G, B, n, config.ridge, config.max_cond, config.rcond)
+    info.update(
+        n_examples=int(n),
+        ridge=float(config.ridge),
+        horizon_s=K / prepared.rate_hz,
+        fit_s=round(time.perf_counter() - t0, 3),
+        train_rms=tuple(float(r) for r in train_rms(G, B, yy, n, C)),
+    )
+    return LinearParams(coef=C, model=model, num_lags=K, rate_hz=float(prepared.rate_hz), info=tuple(info.items()))
+
+
+# ---------------------------------------------------------------- save / load
+
+
+def save(params: LinearParams, directory) -> None:
+    """Write ``params.npz`` (coef) and ``params.json`` (metadata, block layout) into ``directory``."""
+    os.makedirs(directory, exist_ok=True)
+    np.savez(os.path.join(directory, PARAMS_NPZ), coef=np.asarray(params.coef, np.float64))
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "model": params.model,
+        "num_lags": params.num_lags,
+        "rate_hz": params.rate_hz,
+        "blocks": [list(b) for b in blocks(params.model, params.num_lags)],
+        "info": params.info_dict(),
+    }
+    with open(os.path.join(directory, PARAMS_JSON), "w") as fh:
+        json.dump(meta, fh, indent=1)
+
+
+def load(directory) -> LinearParams:
+    """Read parameters written by :func:`save`; :class:`HelijaxError` if missing or inconsistent."""
+    npz, meta_path = os.path.join(directory, PARAMS_NPZ), os.path.join(directory, PARAMS_JSON)
+    for path in (npz, meta_path):
+        if not os.path.isfile(path):
+            raise HelijaxError(f"{path}: missing (was this model fitted into '{directory}'?)")
+    with open(meta_path) as fh:
+        meta = json.load(fh)
+    with np.load(npz) as z:
+        coef = z["coef"]
+    width = sum(w for _, w in blocks(meta["model"], meta["num_lags"]))
+    if coef.shape != (width, 6):
+        raise HelijaxError(f"{npz}: coef has shape {coef.shape}, expected {(width, 6)} for {meta['model']}")
+    info = tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in meta.get("info", {}).items())
+    return LinearParams(coef=coef, model=meta["model"], num_lags=int(meta["num_lags"]),
+                        rate_hz=float(meta["rate_hz"]), info=info)
+
+
+# ---------------------------------------------------------------- registry entries
+
+
+def config_from_args(args) -> LinearConfig:
+    """``helijax fit`` flags -> :class:`LinearConfig` (the generic ``--ridge``, ``--lag-horizon``)."""
+    return LinearConfig(ridge=float(getattr(args, "ridge", 0.0) or 0.0),
+                        horizon_s=getattr(args, "lag_horizon", None))
+
+
+def _spec(model: str, description: str) -> ModelSpec:
+    return ModelSpec(
+        name=model,
+        description=description,
+        fit=functools.partial(fit, model=model),
+        predict_window=predict_window,
+        predict=lambda params, split: predict_split(predict_window, params, split),
+        save=save,
+        load=load,
+        config_from_args=config_from_args,
+    )
+
+
+LINEAR_ACCEL = _spec("linear-accel", "Linear Acceleration, Eq. 3: f = P x_t + Q y_t")
+LINEAR_LAG = _spec("linear-lag", "Linear Lag, Eq. 4: f = P x_t + sum_i Q_i y_{t-i}")
+QUADRATIC_LAG = _spec("quadratic-lag", "Quadratic Lag, Eq. 5: f = P beta(x_t) + sum_i Q_i beta(y_{t-i})")
+LINEAR_LAG_STATES = _spec("linear-lag-states", "Extended Linear Lag (V-E): Eq. 4 plus past states [v w]")

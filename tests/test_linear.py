@@ -1,0 +1,278 @@
+"""Closed-form baselines (Eq. 3–5, Section V-E): design layout, planted recovery, lag alignment, ordering."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from helijax import features, models
+from helijax.data import pipeline
+from helijax.errors import HelijaxError
+from helijax.models import linear
+
+K = 4  # lags in the synthetic tests (window of 5 samples)
+
+
+def _prepared(xy_PTF, f_PT6, num_lags=K, rate_hz=50.0):
+    """A Prepared whose train split is exactly these arrays (every part full length)."""
+    P, T, _ = xy_PTF.shape
+    split = pipeline.Split(
+        xy=jnp.asarray(xy_PTF, jnp.float32), f=jnp.asarray(f_PT6, jnp.float32),
+        index=features.example_index(np.full(P, T), num_lags), num_lags=num_lags, parts=None,
+    )
+    return pipeline.Prepared(splits={"train": split}, rate_hz=rate_hz, horizon_s=num_lags / rate_hz,
+                             num_lags=num_lags, maneuver_names=("m",), dropped_parts=0)
+
+
+def _random_xy(seed, P=6, T=200):
+    """Independent random per-sample features (full-rank designs), constant 1 at index 6."""
+    xy = np.random.default_rng(seed).normal(size=(P, T, features.XY_SIZE)).astype(np.float32)
+    xy[..., linear.ONE] = 1.0
+    return xy
+
+
+def _windows(xy, num_lags=K):
+    index = features.example_index(np.full(xy.shape[0], xy.shape[1]), num_lags)
+    return index, features.window(jnp.asarray(xy), index, num_lags)
+
+
+# ---------------------------------------------------------------- β and design layout
+
+
+def test_beta_hand_computed():
+    got = np.asarray(features.beta(jnp.array([[-2.0, 0.0, 3.0]])))
+    np.testing.assert_array_equal(got, [[-2.0, 0.0, 3.0, 0.0, 0.0, 9.0, 4.0, 0.0, 0.0]])
+
+
+def _coded_window():
+    """One window whose entry (row r, feature c) is 100 r + c, so every column names its source."""
+    r = np.arange(K + 1)[:, None] * 100.0
+    c = np.arange(features.XY_SIZE)[None, :]
+    return jnp.asarray((r + c)[None], jnp.float32)
+
+
+@pytest.mark.parametrize("model", linear.DESIGNS)
+def test_design_width_matches_blocks(model):
+    width = sum(w for _, w in linear.blocks(model, K))
+    assert linear.DESIGNS[model](_coded_window()).shape == (1, width)
+
+
+def test_lag_blocks_read_the_past_newest_first():
+    d = np.asarray(linear.design_linear_lag_states(_coded_window()))[0]
+    assert list(d[:7]) == [400 + c for c in range(7)]  # x_t is the last row (t = row K)
+    for i in range(K + 1):  # Q_i multiplies y_{t-i}: row K - i
+        assert list(d[7 + 8 * i : 15 + 8 * i]) == [100 * (K - i) + c for c in range(7, 15)]
+    start = 7 + 8 * (K + 1)
+    for j in range(1, K + 1):  # R_j multiplies [v ω]_{t-j}
+        assert list(d[start + 6 * (j - 1) : start + 6 * j]) == [100 * (K - j) + c for c in range(6)]
+
+
+def test_quadratic_design_keeps_one_constant():
+    win = _coded_window().at[0, -1, 0].set(-3.0)  # v_x at t negative
+    d = np.asarray(linear.design_quadratic_lag(win))[0]
+    assert d[0] == 406.0  # the constant column is x's own entry, once (β(1) would repeat it)
+    np.testing.assert_array_equal(d[1:7], [-3.0, 401, 402, 403, 404, 405])  # z block of β([v ω])
+    np.testing.assert_array_equal(d[7:13], [0.0, 401**2, 402**2, 403**2, 404**2, 405**2])  # max(0,z)²
+    np.testing.assert_array_equal(d[13:19], [9.0, 0, 0, 0, 0, 0])  # min(0,z)²
+    np.testing.assert_array_equal(d[19:27], [400 + c for c in range(7, 15)])  # β(y_t) z block
+    assert (np.asarray(d) == 406.0).sum() == 1
+
+
+# ---------------------------------------------------------------- solver
+
+
+def test_solver_float64_recovers_badly_scaled_columns():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(3000, 40)) * np.logspace(-3, 3, 40)  # column norms span 1e6
+    C = rng.normal(size=(40, 6))
+    Y = X @ C
+    got, info = linear.solve_normal_equations(X.T @ X, X.T @ Y, X.shape[0])
+    # Raw XᵀX has cond ≈ 1e12 (past max_cond): only the column scaling keeps it on the Cholesky path.
+    assert info["solver"] == "cholesky" and info["cond"] < 10
+    np.testing.assert_allclose(got, C, rtol=1e-7, atol=0)
+
+
+def test_solver_falls_back_to_min_norm_lstsq_on_duplicate_columns():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(500, 5))
+    X = np.concatenate([X, X[:, :1]], axis=1)  # column 5 duplicates column 0
+    Y = X[:, :1] * 2.0 + X[:, 1:2]
+    C, info = linear.solve_normal_equations(X.T @ X, X.T @ Y, 500)
+    assert info["solver"] == "lstsq" and info["rank"] == 5
+    np.testing.assert_allclose(C[[0, 5], 0], [1.0, 1.0], rtol=1e-8)  # the minimum-norm split of 2.0
+    np.testing.assert_allclose(X @ C, Y, atol=1e-9)
+
+
+def test_ridge_shrinks_scaled_coefficients():
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(400, 8))
+    Y = X @ rng.normal(size=(8, 6)) + 0.1 * rng.normal(size=(400, 6))
+    G, B = X.T @ X, X.T @ Y
+    c0, _ = linear.solve_normal_equations(G, B, 400)
+    c1, _ = linear.solve_normal_equations(G, B, 400, ridge=0.5)
+    assert np.linalg.norm(c1) < 0.8 * np.linalg.norm(c0)
+
+
+# ---------------------------------------------------------------- planted coefficients
+
+
+@pytest.mark.parametrize("model", linear.DESIGNS)
+def test_planted_coefficients_recovered(model):
+    xy = _random_xy(seed=3)
+    index, win = _windows(xy)
+    width = sum(w for _, w in linear.blocks(model, K))
+    C = np.random.default_rng(4).normal(size=(width, 6))
+    f = np.zeros(xy.shape[:2] + (6,))
+    f[index[:, 0], index[:, 1]] = np.asarray(linear.DESIGNS[model](win), np.float64) @ C
+    params = models.get(model).fit(_prepared(xy, f), None, None)
+    assert params.info_dict()["solver"] == "cholesky"
+    rel = np.max(np.abs(params.coef - C)) / np.max(np.abs(C))
+    assert rel < 1e-5, f"{model}: max relative coefficient error {rel:.2e}"
+
+
+def _lagged_targets(xy):
+    """f_x = 2 u₂(t−3) − 1.5 u̇₁(t−1) + 0.7 max(0, u₁(t−2))², built from raw arrays (not from a design)."""
+    f = np.zeros(xy.shape[:2] + (6,))
+    t = np.arange(K, xy.shape[1])
+    f[:, t, 0] = 2.0 * xy[:, t - 3, 8] - 1.5 * xy[:, t - 1, 11] + 0.7 * np.maximum(xy[:, t - 2, 7], 0.0) ** 2
+    return f
+
+
+def test_lag_alignment_quadratic_lag():
+    xy = _random_xy(seed=5)
+    params = models.get("quadratic-lag").fit(_prepared(xy, _lagged_targets(xy)), None, None)
+    q = linear.coefficient_blocks(params)
+    want = {("Q_3", 1): 2.0, ("Q_1", 4): -1.5, ("Q_2", 8): 0.7}  # β(y) = [z (8), z₊² (8), z₋² (8)]
+    for (name, col), value in want.items():
+        assert q[name][0, col] == pytest.approx(value, rel=1e-5), f"{name}[{col}] (reversed lags would put it at Q_{K - int(name[2:])})"
+    rest = np.concatenate([np.delete(q[n][0], [c for (m, c) in want if m == n]) for n in q])
+    assert np.max(np.abs(rest)) < 1e-5
+
+
+def test_lag_alignment_linear_lag_predicts_through_windows():
+    xy = _random_xy(seed=6)
+    f = np.zeros(xy.shape[:2] + (6,))
+    f[:, K:, 2] = 3.0 * xy[:, : -K, 7]  # fv_z = 3 u₁(t − K): only the oldest row knows it
+    prep = _prepared(xy, f)
+    params = models.get("linear-lag").fit(prep, None, None)
+    assert linear.coefficient_blocks(params)[f"Q_{K}"][2, 0] == pytest.approx(3.0, rel=1e-5)
+    assert abs(linear.coefficient_blocks(params)["Q_0"][2, 0]) < 1e-5
+    pred = models.get("linear-lag").predict(params, prep.splits["train"])
+    target = np.asarray(features.at_index(prep.splits["train"].f, prep.splits["train"].index))
+    np.testing.assert_allclose(pred, target, atol=1e-4)
+
+
+def test_consistent_control_rates_make_lag_design_rank_deficient():
+    """With u̇ the backward difference of u, u̇_{t−i} (i < K) is redundant: min-norm lstsq, exact predictions."""
+    rng = np.random.default_rng(7)
+    P, T, dt = 6, 200, 0.02
+    xy = np.asarray(features.sample_features(*(jnp.asarray(rng.normal(size=(P, T, n)), jnp.float32) for n in (3, 3, 4)), dt))
+    f = np.zeros((P, T, 6))
+    t = np.arange(K, T)
+    f[:, t, 1] = 0.5 * xy[:, t - 2, 7] + 0.05 * xy[:, t, 11]  # lagged u and a control rate
+    prep = _prepared(xy, f)
+    params = models.get("linear-lag").fit(prep, None, None)
+    info = params.info_dict()
+    assert info["solver"] == "lstsq"
+    assert info["rank"] == info["columns"] - 4 * K
+    assert max(info["train_rms"]) < 1e-4
+
+
+# ---------------------------------------------------------------- predict_window contract
+
+
+@pytest.fixture(scope="module")
+def fitted_lag():
+    xy = _random_xy(seed=8)
+    prep = _prepared(xy, _lagged_targets(xy))
+    return prep, models.get("quadratic-lag").fit(prep, None, None)
+
+
+def test_predict_window_jit_matches_eager_and_uses_trailing_rows(fitted_lag):
+    prep, params = fitted_lag
+    split = prep.splits["train"]
+    win = features.window(split.xy, split.index[:16], K)
+    eager = linear.predict_window(params, win)
+    np.testing.assert_allclose(jax.jit(linear.predict_window)(params, win), eager, rtol=1e-6)
+    longer = jnp.concatenate([jnp.zeros_like(win[:, :3]), win], axis=1)  # older rows it must ignore
+    np.testing.assert_allclose(linear.predict_window(params, longer), eager, rtol=1e-6)
+    with pytest.raises(ValueError, match="needs windows of 5"):
+        linear.predict_window(params, win[:, 1:])
+
+
+def test_train_rms_from_sums_matches_predictions(fitted_lag):
+    prep, params = fitted_lag
+    split = prep.splits["train"]
+    pred = models.get("quadratic-lag").predict(params, split)
+    target = np.asarray(features.at_index(split.f, split.index))
+    rms = np.sqrt(np.mean((pred - target) ** 2, axis=0))
+    np.testing.assert_allclose(params.info_dict()["train_rms"], rms, atol=2e-5)
+
+
+def test_save_load_round_trip(fitted_lag, tmp_path):
+    _, params = fitted_lag
+    linear.save(params, tmp_path)
+    back = linear.load(tmp_path)
+    np.testing.assert_array_equal(back.coef, params.coef)
+    assert (back.model, back.num_lags, back.rate_hz, back.info) == (params.model, params.num_lags, params.rate_hz, params.info)
+    np.savez(tmp_path / linear.PARAMS_NPZ, coef=params.coef[:-1])
+    with pytest.raises(HelijaxError, match="expected"):
+        linear.load(tmp_path)
+    with pytest.raises(HelijaxError, match="missing"):
+        linear.load(tmp_path / "nowhere")
+
+
+def test_lag_horizon_override_and_errors():
+    xy = _random_xy(seed=9)
+    prep = _prepared(xy, _lagged_targets(xy))
+    params = models.get("linear-lag").fit(prep, linear.LinearConfig(horizon_s=0.04), None)  # 2 lags at 50 Hz
+    assert params.num_lags == 2 and params.coef.shape == (7 + 8 * 3, 6)
+    with pytest.raises(HelijaxError, match="exceeds"):
+        models.get("linear-lag").fit(prep, linear.LinearConfig(horizon_s=1.0), None)
+    with pytest.raises(HelijaxError, match="unknown model 'nope'"):
+        models.get("nope")
+
+
+# ---------------------------------------------------------------- ordering on a vehicle with lag and drag
+
+
+@pytest.fixture(scope="module")
+def ordering_parts():
+    """Data for the Eq. 3 ≥ Eq. 4 ≥ Eq. 5 ordering: the simulator's tiny preset when committed, else the toy.
+
+    The toy needs ~40 parts: with fewer, the 215-column lag design over-fits and
+    Linear Lag can lose to Linear Acceleration on held-out parts.
+    """
+    try:
+        from helijax.sim import PRESETS, simulate
+    except ImportError:
+        PRESETS = None
+    if PRESETS is not None and "tiny" in PRESETS:
+        return simulate(PRESETS["tiny"], 0)
+    from helijax.data.toy import make_toy_parts
+
+    return make_toy_parts(seed=1, num_parts=40, part_s=6.0, rate_hz=100.0)
+
+
+def test_baseline_ordering_in_test_rms_fv_z(ordering_parts):
+    prep = pipeline.prepare(ordering_parts, rate_hz=50.0, horizon_s=0.5, seed=0)
+    test = prep.splits["test"]
+    target = np.asarray(features.at_index(test.f, test.index))[:, 2]
+    rms = {}
+    for name in ("linear-accel", "linear-lag", "quadratic-lag"):
+        spec = models.get(name)
+        pred = spec.predict(spec.fit(prep, None, None), test)[:, 2]
+        rms[name] = float(np.sqrt(np.mean((pred - target) ** 2)))
+    accel, lag, quad = rms["linear-accel"], rms["linear-lag"], rms["quadratic-lag"]
+    assert accel >= lag, f"Linear Lag worse than Linear Accel on fv_z by {lag - accel:.4g} m/s² ({rms})"
+    assert lag >= quad, f"Quadratic Lag worse than Linear Lag on fv_z by {quad - lag:.4g} m/s² ({rms})"
+
+
+def test_spec_metadata_is_static_for_jit(fitted_lag):
+    _, params = fitted_lag
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    assert len(leaves) == 1 and leaves[0].shape == params.coef.shape
+    rebuilt = jax.tree_util.tree_unflatten(treedef, leaves)
+    assert dataclasses.replace(rebuilt, coef=None) == dataclasses.replace(params, coef=None)
