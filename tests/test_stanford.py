@@ -362,3 +362,16 @@ def test_cli_rejects_bad_settings(tmp_path, capsys, argv, match):
     rc = cli.main(["import-stanford", str(tmp_path / "src"), "--out", str(tmp_path / "out")] + argv)
     err = capsys.readouterr().err
     assert rc == 2 and match in err and err.count("\n") == 1
+
+
+def test_rows_marked_invalid_split_the_flight(tmp_path):
+    # an optional position-variance column (1000 = out of the vision system's view) added to the table
+    var = [1000.0 if 10 <= i < 15 else 0.01 for i in range(30)]
+    _flight(tmp_path, smoother=[_row(0.01 * i, v=(1.5, 0, 0)) + f" {var[i]}" for i in range(30)])
+    sm = stanford.DEFAULT_COLUMNS.smoother
+    cols = dataclasses.replace(stanford.DEFAULT_COLUMNS, smoother=dataclasses.replace(
+        sm, width=25, fields={**sm.fields, "pos_var": (24, 25)}))
+    parts, report = stanford.import_flights(tmp_path, rate_hz=100.0, part_s=0.1, config=QUICK, columns=cols)
+    assert report.flights[0].segments == 2 and parts.num_parts == 2
+    assert report.total("remainders") == 1 and report.total("remainder_s") == pytest.approx(0.05)
+    assert parts.t[0, -1] < 0.1 and parts.t[1, 0] == pytest.approx(0.15)

@@ -58,6 +58,8 @@ class ColumnMap:
     ``fields`` maps a name to a half-open column range ``(start, stop)``;
     ``width`` is the exact number of columns a row must have; ``text_columns``
     are not parsed as numbers (the record tag, whose format is undocumented).
+    Optional smoother fields: ``a`` (frame check), ``pos_var`` (rows at or above
+    ``ImportConfig.invalid_variance`` are invalid and split the flight).
     """
 
     width: int
@@ -115,6 +117,7 @@ class ImportConfig:
     rate_frame: str = "body"  # frame of smoother ω columns: body (Eq. 1) | world | auto
     frame_ratio: float = 2.0  # evidence for the other frame must fit this many times better to warn/choose
     maneuver_suffix: str = r"[_\-]?\d+$"  # regex stripped from a directory name to give its maneuver
+    invalid_variance: float = 999.0  # m², rows whose optional "pos_var" column reaches this are invalid
 
 
 FRAMES = ("world", "body", "auto")
@@ -292,8 +295,13 @@ def _central(x, dt):
 
 
 def _rel_rms(a, b):
-    """``rms(a − b) / rms(b)``: 0 is a perfect fit; about 1 or more is no fit."""
-    return float(np.sqrt(np.mean((a - b) ** 2)) / max(np.sqrt(np.mean(b**2)), 1e-12))
+    """``median ‖a − b‖ / median ‖b‖`` over rows: 0 is a perfect fit, about 1 or more no fit.
+
+    Medians, not means, so that a few outliers (a spike at a seam, a bad
+    smoother sample) cannot outvote the bulk of the flight.
+    """
+    num = np.median(np.linalg.norm(a - b, axis=-1))
+    return float(num / max(np.median(np.linalg.norm(b, axis=-1)), 1e-12))
 
 
 def _rot(q, a):
@@ -580,6 +588,8 @@ def _flight(flight_dir, cols, cfg, rate_hz, part_s, skip):
     valid[lo:hi] = True
     _, age = hold_controls(t_s, t_c, u_c)
     valid &= age <= cfg.control_max_age_s
+    if "pos_var" in cols.smoother.fields:  # the log marks these rows invalid (out of the vision system's view)
+        valid &= sm.field(cols.smoother, "pos_var") < cfg.invalid_variance
     rep.gaps = int(np.sum((np.diff(t_s[lo:hi]) > cfg.gap_threshold_s))) if hi - lo > 1 else 0
     segs = [(a, b) for a, b in segments(t_s, valid, cfg.gap_threshold_s)]
     rep.segments = len(segs)
@@ -722,7 +732,7 @@ def _fmt_rows(cols: Sequence[np.ndarray], tag: str) -> str:
 
 def write_stanford_flight(directory, t, r, q, v, w, u, *, velocity_frame: str = "world",
                           rate_frame: str = "body", control_every: int = 1, maneuver: str | None = None,
-                          columns: StanfordColumns = DEFAULT_COLUMNS) -> None:
+                          breaks: Sequence[int] = (), columns: StanfordColumns = DEFAULT_COLUMNS) -> None:
     """Write one continuous flight in the Stanford layout (the inverse of the loader).
 
     Args:
@@ -732,6 +742,8 @@ def write_stanford_flight(directory, t, r, q, v, w, u, *, velocity_frame: str = 
       velocity_frame / rate_frame: frame in which v / ω are written (the
         documented layout: world velocity, body rates).
       control_every: write every k-th control sample (a slower control log).
+      breaks: row indices where the trajectory jumps (e.g. idle -> flight); the
+        acceleration columns are differentiated on each piece separately.
     Only the default column positions are written (custom maps are for reading).
     """
     if columns != DEFAULT_COLUMNS:
@@ -741,8 +753,10 @@ def write_stanford_flight(directory, t, r, q, v, w, u, *, velocity_frame: str = 
     v_world = _rot(q, v)
     v_out = v_world if velocity_frame == "world" else v
     w_out = _rot(q, w) if rate_frame == "world" else w
-    accel = _central(v_world, dt)  # world-frame inertial acceleration
-    alpha = _central(w_out, dt)
+    pieces = [i for i in np.split(np.arange(len(t)), list(breaks)) if len(i)]
+    diff = lambda x, i: _central(x[i], dt) if len(i) >= 3 else np.zeros((len(i), 3))  # noqa: E731
+    accel = np.concatenate([diff(v_world, i) for i in pieces])  # world-frame inertial acceleration
+    alpha = np.concatenate([diff(w_out, i) for i in pieces])
     euler = np.stack(_bucketed(rotations.to_euler, q), axis=1)
     q_xyzw = q[:, [1, 2, 3, 0]]  # scalar-last, as logged
     os.makedirs(directory, exist_ok=True)
@@ -783,6 +797,6 @@ def write_stanford_dataset(flights: Parts | Iterable[Mapping[str, np.ndarray]], 
         r, q, v, w, u = (np.concatenate([p, np.asarray(fl[k], np.float64)]) for p, k in zip(pre, "rqvwu", strict=True))
         t = t_start + np.arange(len(r)) / rate
         d = os.path.join(os.fspath(root), names[i] if names else f"flight_{i:03d}")
-        write_stanford_flight(d, t, r, q, v, w, u, **kwargs)
+        write_stanford_flight(d, t, r, q, v, w, u, breaks=[len(pre[0])], **kwargs)
         out.append(d)
     return out
