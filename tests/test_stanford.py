@@ -56,7 +56,7 @@ def test_round_trip_gives_the_true_f_at_100hz(toy_parts, imported_100):
     # under 1 % of the RMS of f; 0.02 m/s² (rad/s²) leaves margin for the float32 arithmetic.
     rms = np.sqrt(np.mean(np.concatenate(err_true) ** 2, axis=0))
     assert np.all(rms < 0.02), rms
-    assert np.all(rms < 0.01 * np.sqrt(np.mean(toy_parts.f_true**2, axis=(0, 1))) + 1e-2)
+    assert np.all(rms < 0.01 * np.sqrt(np.mean(toy_parts.f_true**2, axis=(0, 1))))  # toy RMS f is 1.6–8.9
 
 
 def test_round_trip_at_50hz_matches_filtered_true_f(toy_parts, toy_root):
@@ -73,6 +73,7 @@ def test_round_trip_at_50hz_matches_filtered_true_f(toy_parts, toy_root):
         seg_start = int(round((float(report.flights[flight].idle_dropped_s) - IDLE_S) * 100))
         ok = idx - seg_start >= len(taps) + 1  # away from the segment's one-sided first sample
         errs.append((parts.f_obs[p] - filtered[flight, idx])[ok])
+    assert sum(len(e) for e in errs) > 300  # most samples are compared
     rms = np.sqrt(np.mean(np.concatenate(errs) ** 2, axis=0))
     assert np.all(rms < 0.02), rms
     assert parts.rate_hz == 50.0 and parts.t.shape[1] == 50

@@ -79,7 +79,7 @@ def split_parts(num_parts: int, seed: int, sizes=PAPER_SPLIT) -> dict[str, np.nd
     n_val = int(round(num_parts * sizes[1] / total))
     perm = np.random.default_rng(seed).permutation(num_parts)
     cuts = [perm[:n_train], perm[n_train : n_train + n_val], perm[n_train + n_val :]]
-    return {name: np.sort(c) for name, c in zip(SPLIT_NAMES, cuts)}
+    return {name: np.sort(c) for name, c in zip(SPLIT_NAMES, cuts, strict=True)}
 
 
 @dataclasses.dataclass(frozen=True)
