@@ -376,3 +376,12 @@ def test_rows_marked_invalid_split_the_flight(tmp_path):
     assert report.flights[0].segments == 2 and parts.num_parts == 2
     assert report.total("remainders") == 1 and report.total("remainder_s") == pytest.approx(0.05)
     assert parts.t[0, -1] < 0.1 and parts.t[1, 0] == pytest.approx(0.15)
+
+
+def test_column_map_missing_a_required_field(tmp_path):
+    _flight(tmp_path)
+    sm = stanford.DEFAULT_COLUMNS.smoother
+    fields = {k: v for k, v in sm.fields.items() if k != "v"}
+    cols = dataclasses.replace(stanford.DEFAULT_COLUMNS, smoother=dataclasses.replace(sm, fields=fields))
+    with pytest.raises(stanford.HelijaxError, match=r"smoother: missing fields \['v'\]"):
+        stanford.import_flights(tmp_path, config=QUICK, columns=cols)

@@ -661,8 +661,15 @@ def _stack(pieces: list[dict], rate_hz: float, meta: dict) -> Parts:
                  maneuver_names=names, source=tuple(p["source"] for p in pieces), meta=meta)
 
 
-def _check_settings(rate_hz: float, part_s: float, config: ImportConfig) -> None:
+def _check_settings(rate_hz: float, part_s: float, config: ImportConfig, columns: StanfordColumns) -> None:
     """User-facing settings errors as :class:`HelijaxError` (one line, exit 2), before any work."""
+    for file, names in REQUIRED_FIELDS.items():
+        cmap = getattr(columns, file)
+        missing = [n for n in names if n not in cmap.fields]
+        outside = [n for n, (a, b) in cmap.fields.items() if not 0 <= a < b <= cmap.width]
+        if missing or outside:
+            raise HelijaxError(f"column map for {file}: missing fields {missing}, fields outside the "
+                               f"{cmap.width} columns {outside}")
     for key, val in (("velocity_frame", config.velocity_frame), ("rate_frame", config.rate_frame)):
         if val not in FRAMES:
             raise HelijaxError(f"{key} must be one of {FRAMES}, got {val!r}")
@@ -690,7 +697,7 @@ def import_flights(src_dir, rate_hz: float = 50.0, part_s: float = 10.0, skip_ba
       ``(parts, report)``: parts at ``rate_hz`` with f̃ (Eq. 1 inverse at the
       state rate, then filtered like every other channel) and body-frame v, ω.
     """
-    _check_settings(rate_hz, part_s, config)
+    _check_settings(rate_hz, part_s, config, columns)
     src_dir = os.fspath(src_dir)
     flights = find_flights(src_dir)
     if progress:
