@@ -385,3 +385,10 @@ def test_column_map_missing_a_required_field(tmp_path):
     cols = dataclasses.replace(stanford.DEFAULT_COLUMNS, smoother=dataclasses.replace(sm, fields=fields))
     with pytest.raises(stanford.HelijaxError, match=r"smoother: missing fields \['v'\]"):
         stanford.import_flights(tmp_path, config=QUICK, columns=cols)
+
+
+def test_no_part_long_enough_is_an_error_and_writes_nothing(tmp_path):
+    _flight(tmp_path / "src")  # 0.3 s of flight
+    with pytest.raises(stanford.HelijaxError, match=r"no part of 10 s survived .* 1 shorter remainders of 0.3 s"):
+        stanford.import_to_dataset(tmp_path / "src", tmp_path / "out", rate_hz=100.0, config=QUICK)
+    assert not (tmp_path / "out").exists()

@@ -35,6 +35,14 @@ def anti_alias_taps(factor: int) -> np.ndarray:
     return signal.firwin(numtaps, 0.8 / factor)
 
 
+def anti_alias_delay_s(rate_in_hz: float, rate_out_hz: float) -> float:
+    """Group delay [s] of :func:`resample` from ``rate_in_hz`` to ``rate_out_hz`` (0 when no filtering)."""
+    if np.isclose(rate_in_hz, rate_out_hz):
+        return 0.0
+    taps = anti_alias_taps(int(round(rate_in_hz / rate_out_hz)))
+    return 0.5 * (len(taps) - 1) / rate_in_hz
+
+
 def resample(parts: Parts, rate_hz: float) -> Parts:
     """Anti-alias filter and decimate every channel to ``rate_hz`` (an integer divisor).
 
@@ -52,7 +60,7 @@ def resample(parts: Parts, rate_hz: float) -> Parts:
     factor = int(round(factor))
     taps = anti_alias_taps(factor)
     warm = len(taps) - 1
-    delay_s = 0.5 * warm / parts.rate_hz
+    delay_s = anti_alias_delay_s(parts.rate_hz, rate_hz)  # = warm / 2 samples: linear phase
 
     def filt(a):
         y = signal.lfilter(taps, 1.0, np.asarray(a, np.float64), axis=1)

@@ -712,8 +712,7 @@ def import_flights(src_dir, rate_hz: float = 50.0, part_s: float = 10.0, skip_ba
     report = ImportReport(src=src_dir, flights=reports, rate_hz=rate_hz, part_s=part_s)
     meta = {"generator": "helijax.data.stanford", "import_report": report.to_dict(),
             "config": dataclasses.asdict(config), "state_rate_hz": config.state_rate_hz,
-            "anti_alias_delay_s": 0.5 * (len(pipeline.anti_alias_taps(round(config.state_rate_hz / rate_hz))) - 1)
-            / config.state_rate_hz if rate_hz < config.state_rate_hz else 0.0}
+            "anti_alias_delay_s": pipeline.anti_alias_delay_s(config.state_rate_hz, rate_hz)}
     return _stack(pieces, rate_hz, meta), report
 
 
@@ -721,8 +720,10 @@ def import_to_dataset(src, out, **kwargs) -> tuple[Parts, ImportReport]:
     """:func:`import_flights` then write ``out`` atomically; nothing is written on any error."""
     parts, report = import_flights(src, **kwargs)
     if parts.num_parts == 0:
-        raise HelijaxError(f"{src}: no part of {report.part_s:g} s survived the import "
-                           f"({len(report.flights)} flights; see the report for what was dropped)")
+        raise HelijaxError(
+            f"{src}: no part of {report.part_s:g} s survived the import ({len(report.flights)} flights, "
+            f"{report.total('idle_dropped_s'):.1f} s idle/ground start, {report.total('remainders')} shorter "
+            f"remainders of {report.total('remainder_s'):.1f} s in all, {len(report.skipped)} skipped rows)")
     save_dataset(parts, out)
     return parts, report
 
