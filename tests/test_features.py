@@ -27,9 +27,9 @@ def test_sample_features_layout():
 
 
 def _random_parts(seed, P=3, T=40):
-    k = jax.random.split(jax.random.PRNGKey(seed), 3)
-    return (jax.random.normal(k[0], (P, T, 3)), jax.random.normal(k[1], (P, T, 3)),
-            jax.random.normal(k[2], (P, T, 4)))
+    """v, ω, u test data (NumPy's seeded generator: test inputs, not model randomness)."""
+    rng = np.random.default_rng(seed)
+    return tuple(jnp.asarray(rng.normal(size=(P, T, k)), jnp.float32) for k in (3, 3, 4))
 
 
 @pytest.mark.parametrize("t0", [0, 17, 38])
@@ -64,7 +64,7 @@ def test_window_layout_oldest_first():
 
 
 def test_window_jit_vmap_agree_with_eager():
-    seq = jax.random.normal(jax.random.PRNGKey(2), (3, 20, 15))
+    seq = jnp.asarray(np.random.default_rng(2).normal(size=(3, 20, 15)), jnp.float32)
     index = features.example_index([20, 12, 20], 4)
     eager = features.flat_window(seq, index, 4)
     jitted = jax.jit(features.flat_window, static_argnums=2)(seq, index, 4)
