@@ -150,9 +150,15 @@ def save_dataset(parts: Parts, directory: str | os.PathLike) -> None:
         }
         with open(os.path.join(tmp, "dataset.json"), "w") as fh:
             json.dump(meta, fh, indent=1, sort_keys=True)
+        # Move any old dataset aside before renaming the new one in, so a crash
+        # at any point leaves either the old or the new directory, never neither.
+        old = None
         if os.path.exists(directory):
-            shutil.rmtree(directory)
+            old = tempfile.mkdtemp(prefix=".old-dataset-", dir=parent)
+            os.replace(directory, os.path.join(old, "d"))
         os.replace(tmp, directory)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
