@@ -29,6 +29,21 @@ def memoryless_window_model(params, win):
     return jax.vmap(_memoryless_f)(last[:, 0:3], last[:, 3:6], last[:, 7:11])
 
 
+def probe_model(params, win):
+    """One test model for every case, so all share one compile: the true f, read ``lag`` rows late
+    (0 or 1), plus ``bias`` and ``gain`` ⊙ [v ω] (positive gain: unstable; NaN bias: broken)."""
+    row = (1.0 - params["lag"]) * win[:, -1] + params["lag"] * win[:, -2]
+    f = jax.vmap(_memoryless_f)(row[:, 0:3], row[:, 3:6], win[:, -1, 7:11])
+    return f + params["bias"] + params["gain"] * row[:, 0:6]
+
+
+def probe(lag=0.0, bias=0.0, gain=0.0):
+    return {"lag": jnp.float32(lag), "bias": jnp.full(6, bias, jnp.float32), "gain": jnp.full(6, gain, jnp.float32)}
+
+
+CFG = rollout.RolloutConfig(horizon_s=2.0, start_stride_s=0.5)  # shared by the probe tests: one compile
+
+
 def _parts_from_states(s_PT, u_PT, rate_hz, maneuver):
     dt = 1.0 / rate_hz
     P, T = s_PT.shape[:2]
@@ -69,22 +84,20 @@ def test_start_index_hand_computed():
 
 def test_exact_model_reproduces_zoh_trajectory(zoh_split):
     """Same step, same f: the rollout must equal the logged states up to float32 round-off."""
-    cfg = rollout.RolloutConfig(horizon_s=2.0, start_stride_s=0.5)
-    ro = rollout.rollout_parts(memoryless_window_model, None, zoh_split, cfg)
+    ro = rollout.rollout_parts(probe_model, probe(), zoh_split, CFG)
     assert ro.pred.shape == (ro.starts.shape[0], 101, 13)
     assert ro.starts.shape[0] == 3 * 3  # t0 = 5, 30, 55 fit a 100-step rollout in 160 samples
     assert ro.alive.all()
     err = rollout.state_errors(ro.pred, ro.true)
     assert err["v"].max() < 2e-4 and err["w"].max() < 2e-4  # m/s, rad/s
     assert err["attitude"].max() < 2e-3 and err["position"].max() < 2e-3  # deg, m
-    # The plumbing matters: a model fed a window one sample late must not reproduce it.
-    lagged = lambda p, win: memoryless_window_model(p, win[:, :-1])
-    bad = rollout.state_errors(*_pred_true(lagged, zoh_split, cfg))
+    # The plumbing matters: a model fed its states one sample late must not reproduce it.
+    bad = rollout.state_errors(*_pred_true(probe_model, zoh_split, CFG, probe(lag=1.0)))
     assert bad["v"].max() > 100 * err["v"].max()
 
 
-def _pred_true(fn, split, cfg):
-    ro = rollout.rollout_parts(fn, None, split, cfg)
+def _pred_true(fn, split, cfg, params=None):
+    ro = rollout.rollout_parts(fn, params, split, cfg)
     return ro.pred, ro.true
 
 
@@ -172,17 +185,12 @@ def test_true_f_reproduces_high_rate_toy_to_zoh_tolerance():
 
 def test_unstable_model_is_caught_not_nan(zoh_split):
     """Positive feedback on v and ω blows up; the rollout stops inside the envelope and tables stay finite."""
-    def unstable(params, win):
-        last = win[:, -1]
-        return jnp.concatenate([40.0 * last[:, 0:3], 40.0 * last[:, 3:6] + 1.0], axis=-1)
-
-    cfg = rollout.RolloutConfig(horizon_s=2.0, start_stride_s=0.5)
-    ro = rollout.rollout_parts(unstable, None, zoh_split, cfg)
+    ro = rollout.rollout_parts(probe_model, probe(gain=40.0, bias=1.0), zoh_split, CFG)
     assert np.isfinite(ro.pred).all()
     assert (~ro.alive[:, -1]).all()
     speed = np.linalg.norm(ro.pred[..., 7:10], axis=-1)
-    assert speed.max() <= cfg.envelope.max_speed
-    m = rollout.rollout_metrics(ro, zoh_split.parts.maneuver_names, cfg)
+    assert speed.max() <= CFG.envelope.max_speed
+    m = rollout.rollout_metrics(ro, zoh_split.parts.maneuver_names, CFG)
     assert m["divergence"]["count"] == ro.starts.shape[0]
     assert 0.0 < m["divergence"]["median_time_s"] < 0.5
     assert m["horizons"]["2"]["n"] == 0 and m["horizons"]["2"]["v"] is None
@@ -190,22 +198,22 @@ def test_unstable_model_is_caught_not_nan(zoh_split):
 
 
 def test_nan_model_diverges_at_first_step(zoh_split):
-    nan_model = lambda p, win: jnp.full((win.shape[0], 6), jnp.nan)
-    ro = rollout.rollout_parts(nan_model, None, zoh_split, rollout.RolloutConfig(horizon_s=1.0))
+    ro = rollout.rollout_parts(probe_model, probe(bias=float("nan")), zoh_split, CFG)
     assert not ro.alive[:, 1:].any() and ro.alive[:, 0].all()
     np.testing.assert_allclose(ro.pred[:, -1], ro.pred[:, 0])  # frozen at the start state
+    m = rollout.rollout_metrics(ro, zoh_split.parts.maneuver_names, CFG)
+    assert m["divergence"]["median_time_s"] == pytest.approx(0.02)  # the first step is already outside
+    json.dumps(m, allow_nan=False)
 
 
 def test_metrics_block_values(zoh_split):
     """Horizon keys, per-maneuver grouping and RMS arithmetic on a model with a known constant bias."""
-    bias = jnp.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0])
-    biased = lambda p, win: memoryless_window_model(p, win) + bias
-    cfg = rollout.RolloutConfig(horizon_s=1.0, start_stride_s=None, report_horizons_s=(0.5, 1.0))
-    ro = rollout.rollout_parts(biased, None, zoh_split, cfg)
-    m = rollout.rollout_metrics(ro, zoh_split.parts.maneuver_names, cfg)
-    assert set(m["horizons"]) == {"0.5", "1"}
+    params = dict(probe(), bias=jnp.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    ro = rollout.rollout_parts(probe_model, params, zoh_split, CFG)
+    m = rollout.rollout_metrics(ro, zoh_split.parts.maneuver_names, CFG)
+    assert set(m["horizons"]) == {"0.5", "1", "2"}
     assert set(m["per_maneuver"]) == {"m0", "m1"}
-    assert m["per_maneuver"]["m0"]["1"]["n"] == 2 and m["per_maneuver"]["m1"]["1"]["n"] == 1
+    assert m["per_maneuver"]["m0"]["1"]["n"] == 6 and m["per_maneuver"]["m1"]["1"]["n"] == 3
     err = rollout.state_errors(ro.pred, ro.true)
     np.testing.assert_allclose(m["horizons"]["1"]["v"], np.sqrt(np.mean(err["v"][:, 50] ** 2)), rtol=1e-6)
     # A 0.5 m/s² bias over 0.5 s shifts v by ~0.25 m/s (damping 0.3/s and rotation trim it a little).
@@ -217,9 +225,9 @@ def test_metrics_block_values(zoh_split):
 
 def test_simulate_matches_python_loop(zoh_split):
     """The jitted vmap/scan equals an explicit loop of step_constant_f with shifted windows."""
-    starts = np.array([[1, 5]], np.int32)
+    ro = rollout.rollout_parts(probe_model, probe(), zoh_split, CFG)
+    starts = ro.starts[4:5]
     s0, win0, y_next, _ = rollout.rollout_inputs(zoh_split, starts, 8)
-    s, alive = rollout.simulate(memoryless_window_model, None, s0, win0, y_next, 0.02)
 
     @jax.jit
     def step(st, win, y):
@@ -229,5 +237,4 @@ def test_simulate_matches_python_loop(zoh_split):
     st, win = s0[0], win0[0]
     for n in range(8):
         st, win = step(st, win, y_next[0, n])
-        np.testing.assert_allclose(s[0, n + 1], st, atol=1e-5)
-    assert alive.all()
+        np.testing.assert_allclose(ro.pred[4, n + 1], st, atol=1e-5)
