@@ -1,12 +1,30 @@
 """`helijax simulate`: generate a simulator data set (issue 3)."""
 
-from helijax.errors import HelijaxError
+from __future__ import annotations
+
+import time
 
 
 def register(sub):
-    p = sub.add_parser("simulate", help="generate a simulator data set (issue 3)")
+    p = sub.add_parser("simulate", help="generate a simulator data set (the default data source)")
+    p.add_argument("--preset", default="tiny", help="tiny (CI, 38 parts) or paper (629 parts of 10 s)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed; the same seed gives bit-identical files")
+    p.add_argument("--out", required=True, help="output dataset directory (written atomically)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(run=run)
 
 
 def run(args):
-    raise HelijaxError("'simulate' is not implemented yet")
+    from helijax.data import save_dataset
+    from helijax.sim import get_preset, simulate
+
+    preset = get_preset(args.preset)
+    t0 = time.perf_counter()
+    parts = simulate(preset, seed=args.seed, progress=not args.no_progress)
+    save_dataset(parts, args.out)
+    print(
+        f"wrote {args.out}: {parts.num_parts} parts × {preset.part_s:g} s at {parts.rate_hz:g} Hz "
+        f"(preset {preset.name}, seed {args.seed}); discarded and regenerated {parts.meta['discarded']} "
+        f"parts that left controlled flight; {time.perf_counter() - t0:.1f} s"
+    )
+    return 0

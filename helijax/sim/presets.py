@@ -1,0 +1,57 @@
+"""Simulator presets: every default of a data-generation run, with units."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from helijax.errors import HelijaxError
+from helijax.sim.maneuvers import NAMES
+
+
+@dataclasses.dataclass(frozen=True)
+class SimPreset:
+    """One data set's recipe. Hashable, so it can be a static argument of ``jit``."""
+
+    name: str
+    parts_per_maneuver: tuple[int, ...]  # [19] parts of each family, in maneuvers.NAMES order
+    part_s: float = 10.0  # s, logged length of a part (the paper's 10 s parts, Sec. V-A)
+    warmup_s: float = 3.0  # s, flown but not logged, so hidden states are off trim at t = 0
+    rate_hz: float = 100.0  # Hz, log rate (the Stanford logs' 100 Hz)
+    substeps: int = 5  # RK4 steps per log interval (500 Hz internal; fastest lag 20 ms)
+    chunk_size: int = 64  # parts per jitted vmap call (one compilation per preset)
+    max_rounds: int = 6  # regeneration rounds for parts that depart from controlled flight
+
+    @property
+    def num_parts(self) -> int:
+        return sum(self.parts_per_maneuver)
+
+    @property
+    def log_steps(self) -> int:
+        return int(round(self.part_s * self.rate_hz))
+
+    @property
+    def warmup_steps(self) -> int:
+        return int(round(self.warmup_s * self.rate_hz))
+
+
+def _spread(total: int) -> tuple[int, ...]:
+    """``total`` parts over the 19 families, the remainder to the first ones (629 = 19·33 + 2)."""
+    base, extra = divmod(total, len(NAMES))
+    return tuple(base + (i < extra) for i in range(len(NAMES)))
+
+
+PRESETS = {
+    # CI/tests: every family twice, one chunk.
+    "tiny": SimPreset(name="tiny", parts_per_maneuver=_spread(2 * len(NAMES)), chunk_size=2 * len(NAMES)),
+    # The paper's size: 629 parts of 10 s = 6290 s over 19 maneuvers (Sec. V-A).
+    "paper": SimPreset(name="paper", parts_per_maneuver=_spread(629), chunk_size=160),
+}
+
+
+def get_preset(preset) -> SimPreset:
+    """A :class:`SimPreset` from itself or its name; :class:`HelijaxError` for anything else."""
+    if isinstance(preset, SimPreset):
+        return preset
+    if isinstance(preset, str) and preset in PRESETS:
+        return PRESETS[preset]
+    raise HelijaxError(f"unknown simulator preset {preset!r}; choose one of {sorted(PRESETS)}")

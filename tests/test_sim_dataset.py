@@ -1,0 +1,106 @@
+"""The simulator's data set: the tiny preset, simulated once for this module."""
+
+import numpy as np
+import pytest
+
+from helijax import rotations
+from helijax.data import load_dataset, save_dataset
+from helijax.errors import HelijaxError
+from helijax.sim import PRESETS, VehicleParams, generate, maneuvers, simulate
+
+G = 9.81
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return simulate(PRESETS["tiny"], seed=0, progress=False)
+
+
+def _of(parts, name):
+    return np.flatnonzero(parts.maneuver == maneuvers.NAMES.index(name))
+
+
+def test_all_19_maneuvers_present_finite_and_in_range(tiny):
+    assert tiny.maneuver_names == maneuvers.NAMES and len(set(maneuvers.NAMES)) == 19
+    np.testing.assert_array_equal(np.bincount(tiny.maneuver, minlength=19), 2)
+    assert tiny.rate_hz == 100.0 and tiny.u.shape == (38, 1000, 4) and tiny.f_true.shape == (38, 1000, 6)
+    for a in [tiny.r, tiny.q, tiny.v, tiny.w, tiny.u, tiny.f_obs, tiny.f_true, *tiny.hidden.values()]:
+        assert np.all(np.isfinite(a))
+    assert np.all(np.abs(tiny.u) <= 1.0)
+    assert np.all(tiny.r[..., 2] < 0.0)  # never on the ground (NED z < 0 above it)
+    np.testing.assert_allclose(np.diff(tiny.t, axis=1), 0.01, atol=1e-9)
+    assert tiny.meta["preset"] == "tiny" and tiny.meta["seed"] == 0 and tiny.meta["discarded"] >= 0
+    assert set(tiny.hidden) >= {"servo", "flapping", "inflow", "rotor_speed", "gyro_int", "engine_power"}
+
+
+def test_same_seed_is_bit_identical_and_round_trips(tiny, tmp_path):
+    again = simulate("tiny", seed=0, progress=False)
+    for name in ["r", "q", "v", "w", "u", "f_obs", "f_true"]:
+        assert np.array_equal(getattr(tiny, name), getattr(again, name)), name
+    for name in tiny.hidden:
+        assert np.array_equal(tiny.hidden[name], again.hidden[name]), name
+    save_dataset(tiny, tmp_path / "a")
+    save_dataset(again, tmp_path / "b")
+    a, b = load_dataset(tmp_path / "a", with_hidden=True), load_dataset(tmp_path / "b", with_hidden=True)
+    for name in ["t", "r", "q", "v", "w", "u", "f_obs", "f_true", "length", "maneuver"]:
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.meta == b.meta and a.meta["config_hash"] == tiny.meta["config_hash"]
+    other = simulate("tiny", seed=1, progress=False)
+    assert not np.allclose(other.u, tiny.u)
+
+
+def test_observed_f_matches_true_f(tiny):
+    """f̃ (central differences at 100 Hz) vs the true f.
+
+    Tolerance: the rotor vibration (1/rev ≈ 30 Hz, 2/rev ≈ 60 Hz, aliased) is seen by a
+    central difference with gain sin(ωΔt)/(ωΔt) (0.50 at 1/rev, −0.16 at 2/rev), so f̃
+    misses a predictable part of it. On top of that, O(Δt²) truncation: sticks are held
+    for 10 ms and reach f through 20-30 ms servos, so f has kinks at every sample that a
+    ±10 ms difference smooths; allowed as 8 % of each component's RMS.
+    """
+    p = VehicleParams()
+    w1 = p.omega_nom * 0.01
+    gain = lambda x: np.sin(x) / x  # noqa: E731
+    e1, e2 = abs(1 - gain(w1)) / np.sqrt(2), abs(1 - gain(2 * w1)) / np.sqrt(2)
+    vib = np.array([p.vib_force * e1, p.vib_force * e1, p.vib_force_2rev * e2,
+                    p.vib_moment * e1, p.vib_moment * e1, 0.0])
+    err = np.sqrt(np.mean((tiny.f_obs - tiny.f_true) ** 2, axis=(0, 1)))
+    scale = np.sqrt(np.mean(tiny.f_true**2, axis=(0, 1)))
+    assert np.all(err <= 1.25 * vib + 0.08 * scale + 0.02), (err, vib, scale)
+    # Up-down (the paper's hardest component) agrees to better than 3 % of its RMS.
+    assert err[2] < 0.03 * scale[2]
+
+
+def test_flips_and_rolls_go_upside_down_at_several_rad_s(tiny):
+    for name, axis in [("flips", 1), ("rolls", 0)]:
+        for p in _of(tiny, name):
+            c33 = np.asarray(rotations.rotation_matrix(tiny.q[p]))[:, 2, 2]  # body z · world down
+            assert c33.min() < -0.9 and c33.max() > 0.9, name  # upright and inverted in one part
+            assert np.abs(tiny.w[p, :, axis]).max() > 4.0, name
+
+
+def test_aggressive_maneuvers_reach_several_g(tiny):
+    idx = np.concatenate([_of(tiny, n) for n in ("loops", "freestyle_aggressive", "chaos")])
+    assert np.abs(tiny.f_true[idx, :, 2]).max() > 2.5 * G
+    hover = _of(tiny, "hover")
+    # Hover hangs at ~1 g; gusts (0.6 m/s RMS) move a lightly loaded rotor by ~10 % of its thrust.
+    assert np.abs(tiny.f_true[hover, :, 2] + G).mean() < 0.15 * G
+
+
+def test_free_fall_chop_has_low_collective_and_small_specific_force(tiny):
+    hover_u4 = tiny.u[_of(tiny, "hover"), :, 3].mean()
+    for p in _of(tiny, "free_fall"):
+        prm = generate.part_parameters(0, p, int(tiny.source[p].split("round")[-1]))
+        t_c, t_f, _ = (float(x) for x in maneuvers.free_fall_timing(prm))
+        t = tiny.t[p] - tiny.meta["warmup_s"]
+        chop = (t > t_c + 0.25) & (t < t_c + t_f)  # after stick, servo and inflow lags
+        assert chop.sum() > 40
+        fv = np.linalg.norm(tiny.f_true[p, chop, :3], axis=-1)
+        assert np.sqrt(np.mean(fv**2)) < 0.4 * G
+        assert tiny.u[p, chop, 3].mean() < hover_u4 - 0.3  # collective chopped to zero thrust
+        assert np.abs(tiny.f_true[p, :, 2]).max() > 1.5 * G  # and a hard recovery
+
+
+def test_unknown_preset_is_a_clear_error():
+    with pytest.raises(HelijaxError, match="unknown simulator preset 'huge'"):
+        simulate("huge", seed=0)
