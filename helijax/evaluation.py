@@ -1,0 +1,216 @@
+"""The evaluation every model reports through (Section V-D, Fig. 5).
+
+Per component (``F_NAMES``: body axes, z down, so fv_z is up-down):
+
+  RMS      sqrt(mean_e (f̂ − f̃)²)                       m/s² (fv_*), rad/s² (fw_*)
+  overall  sqrt(mean_k MSE_k)  (the paper's overall RMS; mixes units, as Fig. 5 does)
+  NRMSE    RMS_k / std(f̃_k)    (population std of the split's targets)
+  fit %    100 (1 − NRMSE_k)   (MATLAB ``compare`` / nonlinear-benchmark convention)
+
+A metrics dict maps model name -> one entry from :func:`evaluate_predictions`;
+:func:`improvement_over` compares every model with Linear Acceleration.
+
+Axis legend: E examples, F = 6 components.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+
+import numpy as np
+
+from helijax import features
+from helijax.dynamics import F_NAMES
+from helijax.errors import HelijaxError
+
+BASELINE = "linear-accel"
+
+
+def _rms(err_Ex6: np.ndarray) -> dict[str, float]:
+    mse = np.mean(err_Ex6 * err_Ex6, axis=0)
+    out = {name: float(np.sqrt(m)) for name, m in zip(F_NAMES, mse, strict=True)}
+    out["overall"] = float(np.sqrt(np.mean(mse)))
+    return out
+
+
+def _nrmse(err_Ex6: np.ndarray, target_Ex6: np.ndarray) -> dict[str, float | None]:
+    """RMS over target std per component; None where the target is constant (undefined)."""
+    rms = np.sqrt(np.mean(err_Ex6 * err_Ex6, axis=0))
+    std = np.std(target_Ex6, axis=0)
+    vals = [float(r / s) if s > 0 else None for r, s in zip(rms, std, strict=True)]
+    out = dict(zip(F_NAMES, vals, strict=True))
+    known = [v for v in vals if v is not None]
+    out["overall"] = float(np.sqrt(np.mean(np.square(known)))) if known else None
+    return out
+
+
+def _fit_percent(nrmse: dict) -> dict[str, float | None]:
+    return {k: None if v is None else 100.0 * (1.0 - v) for k, v in nrmse.items()}
+
+
+def evaluate_predictions(pred_Ex6, target_Ex6, maneuver_E, maneuver_names, split_name: str) -> dict:
+    """One model's metrics entry: RMS, NRMSE, fit % per component, overall, and per maneuver.
+
+    Maneuvers with no examples in the split are listed under
+    ``"empty_maneuvers"`` rather than given undefined numbers.
+    """
+    pred = np.asarray(pred_Ex6, np.float64)
+    target = np.asarray(target_Ex6, np.float64)
+    maneuver = np.asarray(maneuver_E)
+    if pred.shape != target.shape or pred.ndim != 2 or pred.shape[1] != len(F_NAMES):
+        raise HelijaxError(f"predictions {pred.shape} and targets {target.shape} must both be [E, {len(F_NAMES)}]")
+    if maneuver.shape != (pred.shape[0],):
+        raise HelijaxError(f"maneuver labels {maneuver.shape} do not match {pred.shape[0]} examples")
+    if pred.shape[0] == 0:
+        raise HelijaxError(f"split '{split_name}' has no examples to evaluate")
+    err = pred - target
+    nrmse = _nrmse(err, target)
+    per_maneuver, empty = {}, []
+    for m, name in enumerate(maneuver_names):
+        sel = maneuver == m
+        if not np.any(sel):
+            empty.append(name)
+            continue
+        per_maneuver[name] = dict(_rms(err[sel]), n_examples=int(np.sum(sel)))
+    return {
+        "split": split_name,
+        "rms": _rms(err),
+        "nrmse": nrmse,
+        "fit_percent": _fit_percent(nrmse),
+        "per_maneuver": per_maneuver,
+        "empty_maneuvers": empty,
+        "n_examples": int(pred.shape[0]),
+    }
+
+
+def evaluate_model(spec, params, prepared, split_name: str = "test") -> dict:
+    """Predict ``prepared.splits[split_name]`` with a registry model and evaluate it."""
+    if split_name not in prepared.splits:
+        raise HelijaxError(f"unknown split '{split_name}' (known: {', '.join(prepared.splits)})")
+    split = prepared.splits[split_name]
+    if split.num_examples == 0:
+        raise HelijaxError(f"split '{split_name}' has no examples (parts shorter than {prepared.horizon_s} s?)")
+    pred = spec.predict(params, split)
+    target = np.asarray(features.at_index(split.f, split.index))
+    return evaluate_predictions(pred, target, split.example_maneuver(), prepared.maneuver_names, split_name)
+
+
+def _improvement(rms: float, base: float) -> float | None:
+    return None if base <= 0 else 100.0 * (1.0 - rms / base)
+
+
+def improvement_over(metrics: dict, base: str = BASELINE) -> dict:
+    """Improvement % in RMS of every model over ``base``: ``{model: {component|overall: %, "per_maneuver": …}}``.
+
+    Positive means smaller error than ``base`` (the paper's "58 % overall").
+    """
+    if base not in metrics:
+        raise HelijaxError(f"no '{base}' entry to compare against (have: {', '.join(metrics) or 'none'})")
+    ref = metrics[base]
+    out = {}
+    for model, entry in metrics.items():
+        imp = {k: _improvement(v, ref["rms"][k]) for k, v in entry["rms"].items()}
+        imp["per_maneuver"] = {
+            m: {k: _improvement(vals[k], ref["per_maneuver"][m][k]) for k in ("fv_z", "overall")}
+            for m, vals in entry["per_maneuver"].items()
+            if m in ref["per_maneuver"]
+        }
+        out[model] = imp
+    return out
+
+
+def with_improvement(metrics: dict, base: str = BASELINE) -> dict:
+    """``metrics`` with an ``"improvement_pct"`` entry per model when ``base`` is present (else unchanged)."""
+    if base not in metrics:
+        return metrics
+    imp = improvement_over(metrics, base)
+    return {model: dict(entry, improvement_pct=imp[model]) for model, entry in metrics.items()}
+
+
+def _clean(obj):
+    """Replace non-finite floats by None so the file is strict JSON."""
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _write_atomic(path, text: str) -> None:
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=directory)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def write_metrics(path, metrics: dict) -> None:
+    """Write ``metrics`` as strict JSON (NaN/inf -> null), atomically."""
+    _write_atomic(path, json.dumps(_clean(metrics), indent=1, allow_nan=False) + "\n")
+
+
+def _fmt(v, digits: int = 3) -> str:
+    return "—" if v is None else f"{v:.{digits}f}"
+
+
+def _maneuver_rows(metrics: dict) -> list[str]:
+    seen = []
+    for entry in metrics.values():
+        seen += [m for m in entry["per_maneuver"] if m not in seen]
+    return seen
+
+
+def _per_maneuver_table(metrics: dict, key: str) -> list[str]:
+    models = list(metrics)
+    lines = ["| maneuver | " + " | ".join(models) + " |", "|---" * (len(models) + 1) + "|"]
+    for m in _maneuver_rows(metrics):
+        vals = [metrics[model]["per_maneuver"].get(m, {}).get(key) for model in models]
+        lines.append(f"| {m} | " + " | ".join(_fmt(v) for v in vals) + " |")
+    lines.append("| **all** | " + " | ".join(_fmt(metrics[model]["rms"][key]) for model in models) + " |")
+    return lines
+
+
+def _component_table(metrics: dict) -> list[str]:
+    imp = improvement_over(metrics) if BASELINE in metrics else None
+    cols = list(F_NAMES) + ["overall"]
+    head = cols + (["Δ fv_z vs linear-accel", "Δ overall vs linear-accel"] if imp else [])
+    lines = ["| model | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
+    for model, entry in metrics.items():
+        cells = [_fmt(entry["rms"][k]) for k in cols]
+        if imp:
+            cells += [_fmt(imp[model]["fv_z"], 1) + " %", _fmt(imp[model]["overall"], 1) + " %"]
+        lines.append(f"| {model} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def markdown_table(metrics: dict) -> str:
+    """Fig. 5 of the paper in numbers: up-down and overall RMS per maneuver, and RMS per component."""
+    if not metrics:
+        return "_no models evaluated_\n"
+    split = next(iter(metrics.values()))["split"]
+    n = {model: e["n_examples"] for model, e in metrics.items()}
+    out = [
+        f"## Up-down acceleration (fv_z) RMS per maneuver, {split} split [m/s²] (Fig. 5, bottom)",
+        "",
+        *_per_maneuver_table(metrics, "fv_z"),
+        "",
+        f"## Overall RMS per maneuver, {split} split (Fig. 5, top and middle)",
+        "",
+        *_per_maneuver_table(metrics, "overall"),
+        "",
+        f"## RMS per component, all maneuvers, {split} split (fv: m/s², fw: rad/s²)",
+        "",
+        *_component_table(metrics),
+        "",
+        "Examples per model: " + ", ".join(f"{m} {k}" for m, k in n.items()) + ".",
+    ]
+    empty = sorted({m for e in metrics.values() for m in e.get("empty_maneuvers", [])})
+    if empty:
+        out.append(f"Maneuvers with no {split} examples: {', '.join(empty)}.")
+    return "\n".join(out) + "\n"

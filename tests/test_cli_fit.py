@@ -1,0 +1,88 @@
+"""`helijax fit` + `helijax evaluate` round trip on a tiny toy data set, and their one-line errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from helijax import evaluation, models
+from helijax.cli import main
+from helijax.commands.fit import prepare_data
+from helijax.data.dataset import save_dataset
+
+
+@pytest.fixture(scope="module")
+def data_dir(toy_parts, tmp_path_factory):
+    path = tmp_path_factory.mktemp("cli") / "data"
+    save_dataset(toy_parts, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def runs(data_dir):
+    out = {}
+    for model in ("linear-accel", "linear-lag"):
+        run = data_dir.parent / model
+        assert main(["fit", model, "--data", str(data_dir), "--out", str(run)]) == 0
+        out[model] = run
+    return out
+
+
+def test_fit_writes_run_and_params_load(runs, data_dir):
+    meta = json.loads((runs["linear-lag"] / "model.json").read_text())
+    assert meta["model"] == "linear-lag" and len(meta["data"]["sha256"]) == 64
+    assert meta["prepare"] == {"rate_hz": 50.0, "horizon_s": 0.5, "seed": 0}
+    assert meta["config"]["ridge"] == 0.0
+    spec = models.get("linear-lag")
+    loaded = spec.load(runs["linear-lag"])
+    prepared = prepare_data(data_dir, 50.0, 0.5, 0)
+    fresh = spec.fit(prepared, None, None)
+    np.testing.assert_allclose(loaded.coef, fresh.coef, rtol=1e-12)
+    assert meta["n_train_examples"] == prepared.splits["train"].num_examples
+
+
+def test_evaluate_writes_metrics_matching_the_library(runs, data_dir, tmp_path, capsys):
+    rc = main(["evaluate", str(runs["linear-accel"]), str(runs["linear-lag"]), "--data", str(data_dir),
+               "--out", str(tmp_path)])
+    assert rc == 0
+    one = json.loads((runs["linear-lag"] / "metrics.json").read_text())
+    assert list(one) == ["linear-lag"]
+    entry = one["linear-lag"]
+    assert entry["split"] == "test" and set(entry["rms"]) >= {"fv_z", "overall"}
+    assert entry["n_examples"] > 0 and all("overall" in v for v in entry["per_maneuver"].values())
+    spec = models.get("linear-lag")
+    want = evaluation.evaluate_model(spec, spec.load(runs["linear-lag"]), prepare_data(data_dir, 50.0, 0.5, 0))
+    assert entry["rms"]["fv_z"] == pytest.approx(want["rms"]["fv_z"], rel=1e-6)
+    both = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(both) == {"linear-accel", "linear-lag"}
+    assert both["linear-accel"]["improvement_pct"]["overall"] == 0.0
+    assert both["linear-lag"]["improvement_pct"]["fv_z"] == pytest.approx(
+        100 * (1 - both["linear-lag"]["rms"]["fv_z"] / both["linear-accel"]["rms"]["fv_z"]))
+    assert "| **all** |" in (tmp_path / "metrics.md").read_text()
+    assert (runs["linear-lag"] / "metrics.md").is_file()
+
+
+def _error(argv, capsys):
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    return err
+
+
+def test_unknown_model_is_one_line_error(data_dir, tmp_path, capsys):
+    err = _error(["fit", "linear-nope", "--data", str(data_dir), "--out", str(tmp_path / "r")], capsys)
+    assert "unknown model 'linear-nope'" in err and "quadratic-lag" in err
+
+
+def test_missing_run_is_one_line_error(data_dir, tmp_path, capsys):
+    assert "no such run directory" in _error(["evaluate", str(tmp_path / "none"), "--data", str(data_dir)], capsys)
+    (tmp_path / "empty").mkdir()
+    assert "model.json: missing" in _error(["evaluate", str(tmp_path / "empty"), "--data", str(data_dir)], capsys)
+
+
+def test_mismatched_data_is_refused_unless_allowed(runs, toy_parts, tmp_path, capsys):
+    other = tmp_path / "other"
+    save_dataset(toy_parts.select(np.arange(10)), other)  # different data, same format
+    err = _error(["evaluate", str(runs["linear-accel"]), "--data", str(other)], capsys)
+    assert "is not the data" in err and "--allow-other-data" in err
+    assert main(["evaluate", str(runs["linear-accel"]), "--data", str(other), "--allow-other-data"]) == 0
