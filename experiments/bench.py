@@ -14,7 +14,7 @@ import os
 import platform
 import time
 
-BENCHMARKS = ("import_stanford", "simulate", "relu_step")  # module names under experiments.benchmarks, run in this order
+BENCHMARKS = ("import_stanford", "simulate", "relu_step", "baselines")  # module names under experiments.benchmarks, run in this order
 
 
 def machine() -> dict:
