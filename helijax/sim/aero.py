@@ -6,7 +6,6 @@ up ≠ down) — the asymmetry the paper's β features are meant to catch (Sec. 
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 
@@ -46,10 +45,12 @@ def stabiliser_forces_moments(v_air, w, p):
     return force, moment
 
 
-def gust_step(wind, key, dt, p):
-    """Exact AR(1) update of the coloured (Ornstein–Uhlenbeck) gust, world frame [m/s]."""
+def gust_step(wind, noise, dt, p):
+    """Exact AR(1) update of the coloured (Ornstein–Uhlenbeck) gust, world frame [m/s].
+
+    ``noise`` is a standard normal ``[3]`` drawn by the caller from an explicit key.
+    """
     a = jnp.exp(-dt / p.gust_tau)
-    noise = jax.random.normal(key, wind.shape, wind.dtype)
     return a * wind + p.gust_sigma * jnp.sqrt(1.0 - a**2) * noise
 
 

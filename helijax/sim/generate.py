@@ -54,11 +54,11 @@ def _initial_state(ref, azimuth, vp):
 def _log_step(carry, xs, dt, substeps, vp, pp):
     """One 100 Hz interval: pilot update, log (s, hidden, u, f), integrate ``substeps`` RK4 steps."""
     y, pc, wind = carry
-    ref, stick_noise, key_wind, vib_phases = xs
+    ref, stick_noise, wind_noise, vib_phases = xs
     u, pc = pilot.pilot_step(ref, y.s, pc, stick_noise, dt, pp, vp)
     env = vehicle.Environment(wind=wind, vib_phases=vib_phases)
     y_next, f = vehicle.integrate_interval(y, u, env, dt, substeps, vp)
-    wind = aero.gust_step(wind, key_wind, dt, vp)
+    wind = aero.gust_step(wind, wind_noise, dt, vp)
     return (y_next, pc, wind), (y.s, y.hidden, u, f, wind)
 
 
@@ -86,9 +86,11 @@ def _prepare_part(key, maneuver, n_warm, n_log, dt, vp, pp):
     ref0 = jax.tree.map(lambda a: a[0], ref_N)
     vib = jax.random.uniform(k_vib, (4,), maxval=2 * jnp.pi)
     y0 = _initial_state(ref0, vib[3], vp)
-    pc0 = (jnp.clip(pilot.raw_sticks(ref0, y0.s, pp, vp), -1.0, 1.0), jnp.zeros(4))
+    # Sticks start at the trim servo positions (rudder centred); the warm-up settles the rest.
+    servo = y0.hidden.servo
+    pc0 = (jnp.stack([servo[0], servo[1], 0.0 * servo[0], servo[2]]), jnp.zeros(4))
     wind0 = vp.gust_sigma * jax.random.normal(k_wind0, (3,))
-    xs = (ref_N, jax.random.normal(k_noise, (n, 4)), jax.random.split(k_wind, n),
+    xs = (ref_N, jax.random.normal(k_noise, (n, 4)), jax.random.normal(k_wind, (n, 3)),
           jnp.broadcast_to(vib[:3], (n, 3)))
     return (y0, pc0, wind0), xs, pp
 

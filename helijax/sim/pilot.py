@@ -76,7 +76,9 @@ def from_matrix(m):
         jnp.stack([m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1 - m[0, 0] - m[1, 1] + m[2, 2]]),
     ])
     pivots = jnp.stack([tr, m[0, 0], m[1, 1], m[2, 2]])
-    return rotations.normalize(cands[jnp.argmax(pivots)])
+    best = pivots == jnp.max(pivots)
+    pick = jnp.where(best[0], cands[0], jnp.where(best[1], cands[1], jnp.where(best[2], cands[2], cands[3])))
+    return rotations.normalize(pick)
 
 
 def _attitude_target(ref, f_world):
