@@ -24,6 +24,8 @@ class StudyConfig:
     init_ablation_hidden_units: int = 2500  # N for gaussian-vs-exemplar (paper used 5000)
     fig3_parts: int = 3  # test parts shown in Fig. 3
     fig7_units: int = 12  # hidden units shown in Fig. 7
+    fig6_hidden_units: tuple[int, ...] = (10, 100, 500, 1000, 2500)  # N grid of reproduce's Fig. 6, units
+    fig6_steps: int | None = 5000  # ReLU steps per Fig. 6 point in reproduce (short: the figure shows the trend)
     sweep_hidden_units: tuple[int, ...] = (10, 50, 100, 250, 500, 1000, 2500, 5000)  # Fig. 6 grid, units
     sweep_horizon_s: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0)  # H grid, s
     sweep_steps: int | None = None  # ReLU steps per sweep point (None: the recipe's own)
@@ -39,6 +41,8 @@ TINY = StudyConfig(
     relu_steps=300,
     init_ablation_hidden_units=64,
     fig7_units=8,
+    fig6_hidden_units=(8, 32),
+    fig6_steps=100,
     sweep_hidden_units=(8, 32),
     sweep_horizon_s=(0.0, 0.2),
     sweep_steps=100,
