@@ -104,6 +104,8 @@ def run(config: SweepConfig, data: str | None, seed: int, out_dir: str) -> dict:
     t0 = time.perf_counter()
     base = linear.fit(prepared, model="quadratic-lag")
     rows = [score("quadratic-lag", linear.predict_window, base, prepared, rcfg, time.perf_counter() - t0)]
+    floor = rollout.rollout_metrics(rollout.replay_observed(prepared.splits["test"], rcfg), prepared.maneuver_names,
+                                    rcfg)
     fitted = {}
     key = jax.random.PRNGKey(seed)
     for name, dcfg, ms in points(config):
@@ -120,6 +122,7 @@ def run(config: SweepConfig, data: str | None, seed: int, out_dir: str) -> dict:
                      "fine_tune": dataclasses.asdict(ms)}
         rows.append(score(name, deep.predict_window, params, prepared, rcfg, time.perf_counter() - t0, extra))
     result = {"config": dataclasses.asdict(config), "seed": seed, "data": source, "rows": rows,
+              "observed_f_replay": floor,
               "rollout_config": {"horizon_s": rcfg.horizon_s, "start_stride_s": rcfg.start_stride_s,
                                  "envelope": dataclasses.asdict(rcfg.envelope)},
               "num_test_parts": int(prepared.splits["test"].parts.num_parts)}
@@ -158,7 +161,10 @@ def plot(result: dict, out_dir: str) -> None:
     fig.tight_layout()
     fig.savefig(os.path.join(out_dir, "sweep_depth.png"), dpi=120)
     plt.close(fig)
-    rollout.plot_error_curves({r["name"]: r["rollout"] for r in rows}, os.path.join(out_dir, "sweep_depth_rollout.png"),
+    curves = {r["name"]: r["rollout"] for r in rows}
+    if "observed_f_replay" in result:
+        curves["logged f replay (reference)"] = result["observed_f_replay"]
+    rollout.plot_error_curves(curves, os.path.join(out_dir, "sweep_depth_rollout.png"),
                               title="test rollouts: RMS error against horizon")
 
 

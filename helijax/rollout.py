@@ -194,6 +194,38 @@ def rollout_parts(predict_window_fn: Callable, params, split, config: RolloutCon
                    maneuver=np.asarray(split.parts.maneuver)[starts[:, 0]], dt=dt, wall_s=wall)
 
 
+@jax.jit
+def _replay(s0_R, f_RN6, dt):
+    """Eq. 1 driven by given accelerations (f held per sample) from each start: ``-> [R, N + 1, 13]``."""
+    one = lambda s0, f_N6: dynamics.integrate(lambda s, f, c: (f, c), s0, f_N6, dt)[0]
+    return jax.vmap(one)(s0_R, f_RN6)
+
+
+def replay_observed(split, config: RolloutConfig = RolloutConfig()) -> Rollout:
+    """Reference rollout: Eq. 1 driven by the *logged* f̃ (an oracle of the training targets).
+
+    Same starts and integrator as :func:`rollout_parts`. It is not a lower bound:
+    f̃_t is a central difference, so holding it over [t, t + 1] integrates to
+    ω̂_n − ω_n = ½(ω_{n−1} − ω_n) + ½(ω_{t0} − ω_{t0−1}) — a constant rate
+    offset of half the start's last increment, which tilts the attitude and,
+    through gravity, the velocity. On data with large sample-to-sample ω changes
+    (vibration) this drift can exceed a learned model's.
+    """
+    dt = float(split.parts.dt)
+    num_steps = features.lags_for(config.horizon_s, split.parts.rate_hz)
+    stride = None if config.start_stride_s is None else features.lags_for(config.start_stride_s, split.parts.rate_hz)
+    starts = start_index(split.parts.length, split.num_lags, num_steps, stride)
+    true = _logged_states(split.parts, starts, num_steps)
+    t_RN = starts[:, 1:2] + np.arange(num_steps)[None]
+    f_RN6 = np.asarray(split.f)[starts[:, :1], t_RN]
+    t0 = time.perf_counter()
+    pred = np.asarray(jax.block_until_ready(_replay(jnp.asarray(true[:, 0]), jnp.asarray(f_RN6), dt)))
+    alive = np.asarray(inside(jnp.asarray(pred), config.envelope))
+    alive = np.logical_and.accumulate(alive, axis=1)
+    return Rollout(pred=pred, true=true, alive=alive, starts=starts,
+                   maneuver=np.asarray(split.parts.maneuver)[starts[:, 0]], dt=dt, wall_s=time.perf_counter() - t0)
+
+
 def state_errors(pred, true) -> dict[str, np.ndarray]:
     """Per-step error magnitudes ``[..., N + 1]``: v [m/s], ω [rad/s], attitude [deg], position [m]."""
     rp, qp, vp, wp = dynamics.split_state(jnp.asarray(pred))
@@ -287,7 +319,7 @@ def plot_error_curves(block: dict, path: str, title: str = "rollout error agains
     for ax, k in zip(axes, ERROR_NAMES, strict=True):
         for name, m in models.items():
             t, e = m["curve"]["t_s"], m["curve"][k]
-            pts = [(ti, ei) for ti, ei in zip(t, e, strict=True) if ei is not None and ei > 0]  # log axis
+            pts = [(ti, ei) for ti, ei in zip(t, e, strict=True) if ei is not None and ti > 0]  # log axis
             ax.plot([p[0] for p in pts], [p[1] for p in pts], label=name)
         ax.set_xlabel("horizon [s]")
         ax.set_ylabel(f"RMS {k} error [{ERROR_UNITS[k]}]")

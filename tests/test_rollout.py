@@ -238,3 +238,20 @@ def test_simulate_matches_python_loop(zoh_split):
     for n in range(8):
         st, win = step(st, win, y_next[0, n])
         np.testing.assert_allclose(ro.pred[4, n + 1], st, atol=1e-5)
+
+
+def test_replay_of_observed_f(zoh_split):
+    """Eq. 1 driven by the logged f̃ (an oracle model) from the same starts: small but not zero.
+
+    f̃_t is a central difference, ≈ the mean of the f applied over the two
+    neighbouring samples, so replaying it lags by half a sample; the small rate
+    error tilts the attitude and gravity turns that into velocity error.
+    Measured on this 50 Hz split after 2 s: 0.53 m/s, 0.055 rad/s, 3.2 deg;
+    bounds are 2x that.
+    """
+    ro = rollout.replay_observed(zoh_split, CFG)
+    assert ro.alive.all() and ro.pred.shape == (9, 101, 13)
+    err = rollout.state_errors(ro.pred, ro.true)
+    assert err["v"].max() < 1.1 and err["w"].max() < 0.11 and err["attitude"].max() < 6.5
+    assert err["w"][:, 1].max() < 5e-3  # one step: only the half-sample lag of f̃, O(dt²)
+    assert err["v"].max() > 1e-2  # not trivially exact: f̃ is estimated, not the f that was applied
