@@ -47,7 +47,7 @@ class Recipe:
     optimizer: str = "momentum"  # "momentum": SGD + heavy-ball momentum (paper) | "adam"
     # Peak learning rate for our loss (mean squared error over the minibatch, inputs as
     # the network sees them: raw for paper, standardised for fast). See Recipe.paper().
-    learning_rate: float = 1e-6
+    learning_rate: float = 1e-9
     momentum: float = 0.95  # heavy-ball coefficient (Section V-B)
     schedule: str = "halve"  # "halve": ×0.5 at decay_step (paper) | "cosine": warm-up then cosine to 0
     decay_step: int = 100_000  # step at which "halve" halves the learning rate
@@ -68,14 +68,18 @@ class Recipe:
     def paper(cls, **overrides) -> "Recipe":
         """Section V-B literally: SGD + momentum 0.95, B = 100, 200 000 steps, lr halved at 100 000, N = 2500, raw p.
 
-        The learning rate. The paper's 1e-8 was for its Theano loss and its log units,
-        neither of which is stated. Theano code of the time commonly summed the squared
-        error over the minibatch; our loss is the mean, so the same update needs
-        lr × B = 1e-8 × 100 = 1e-6. With raw inputs and exemplar weights a hidden
-        activation grows like |p|², so the stable step scales like 1 / E|p|⁴ and depends
-        on the data's units: 1e-6 is the mapped value and the default here; it is
-        stable on our 50 Hz windows (m/s, rad/s, normalised sticks). Override with
-        ``--learning-rate`` if a data set's windows are much larger.
+        The learning rate is the one value that cannot be copied. Our loss is the mean
+        squared error over the minibatch (Eq. 2); if the paper's Theano loss was the
+        minibatch *sum*, its 1e-8 would be 1e-6 here, if the mean, 1e-8. Neither is
+        stable on raw windows in our units: with exemplar weights a hidden activation
+        grows like |p|², so the output layer's curvature grows like N·E|p|⁴ and the
+        stable step like 1 / (N·E|p|⁴). On the simulator's 50 Hz windows
+        (E|p|² ≈ 2400, N = 2500) 1e-6 and 1e-7 overflow within 10 steps and 1e-8 blows
+        the validation RMS up to ~10³ m/s²; 1e-9 is the largest power of ten that is
+        stable and learns (validation RMS below Quadratic Lag after 400 steps). We
+        therefore use 1e-9 (the paper's value scaled by 1/10 for our input units) and
+        keep everything else literal. Data with larger windows may need less: the NaN
+        guard stops such a run with a message; pass ``--learning-rate``.
         """
         return dataclasses.replace(cls(name="paper"), **overrides)
 
@@ -492,6 +496,23 @@ def fit(prepared, recipe: Recipe, key, *, ckpt_dir=None, resume=False, progress=
     per-head best-on-validation heads.
     """
     recipe.validate()
+    base, data, val = prepare_data(prepared, recipe)
+    key_init, key_run = jax.random.split(key)
+    state = init_state(init_heads(data, recipe, key_init), recipe)
+    result = train(state, data, val, key_run, recipe, ckpt_dir=ckpt_dir, resume=resume, progress=progress,
+                   mesh=mesh, on_chunk=on_chunk)
+    heads = relu.fold_standardisation(result.best_heads, data.mean_D, data.inv_std_D, data.target_std_H)
+    report = FitReport(recipe, np.asarray(result.best_val_rms).tolist(),
+                       np.asarray(result.best_step).tolist(), result.history, result.resumed_from)
+    return {"base": base, "heads": heads}, report
+
+
+def prepare_data(prepared, recipe: Recipe):
+    """Block 1 of the descent: the closed-form base, then train/val :class:`TrainData` of its residuals.
+
+    ``-> (base, train_data, val_data or None)``; with ``recipe.standardise`` the
+    windows are standardised and the residuals divided by their per-head std.
+    """
     train_split = prepared.splits["train"]
     base = relu.base_fit(prepared)
     width = (train_split.num_lags + 1) * features.XY_SIZE
@@ -507,11 +528,4 @@ def fit(prepared, recipe: Recipe, key, *, ckpt_dir=None, resume=False, progress=
     val = None
     if val_split is not None and val_split.num_examples:
         val = make_train_data(val_split, base, mean_D, inv_std_D, target_std_H)
-    key_init, key_run = jax.random.split(key)
-    state = init_state(init_heads(data, recipe, key_init), recipe)
-    result = train(state, data, val, key_run, recipe, ckpt_dir=ckpt_dir, resume=resume, progress=progress,
-                   mesh=mesh, on_chunk=on_chunk)
-    heads = relu.fold_standardisation(result.best_heads, data.mean_D, data.inv_std_D, target_std_H)
-    report = FitReport(recipe, np.asarray(result.best_val_rms).tolist(),
-                       np.asarray(result.best_step).tolist(), result.history, result.resumed_from)
-    return {"base": base, "heads": heads}, report
+    return base, data, val

@@ -88,30 +88,50 @@ def test_tiny_run_trains_and_beats_quadratic_lag(prepared, tmp_path):
         training.fit(prepared, RECIPE, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ckpt", progress=False)
 
 
-def test_resume_after_a_kill_is_bit_identical(prepared, tmp_path):
-    whole, _ = training.fit(prepared, RECIPE, jax.random.PRNGKey(7), ckpt_dir=tmp_path / "a", progress=False)
+@pytest.fixture(scope="module")
+def data(prepared):
+    _, train_data, val_data = training.prepare_data(prepared, RECIPE)
+    return train_data, val_data
+
+
+def _start(train_data, recipe, seed):
+    return training.init_state(training.init_heads(train_data, recipe, jax.random.PRNGKey(seed)), recipe)
+
+
+def test_resume_after_a_kill_is_bit_identical(data, tmp_path):
+    train_data, val_data = data
+    key = jax.random.PRNGKey(7)
+    whole = training.train(_start(train_data, RECIPE, 7), train_data, val_data, key, RECIPE, ckpt_dir=tmp_path / "a",
+                           progress=False)
 
     def kill(step):
         if step == 250:  # between the checkpoints at 200 and 300
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        training.fit(prepared, RECIPE, jax.random.PRNGKey(7), ckpt_dir=tmp_path / "b", progress=False, on_chunk=kill)
-    resumed, report = training.fit(prepared, RECIPE, jax.random.PRNGKey(7), ckpt_dir=tmp_path / "b", resume=True,
-                                   progress=False)
-    assert report.resumed_from == 200
-    for k in ("W", "B", "w", "b"):
-        np.testing.assert_array_equal(np.asarray(resumed["heads"][k]), np.asarray(whole["heads"][k]))
+        training.train(_start(train_data, RECIPE, 7), train_data, val_data, key, RECIPE, ckpt_dir=tmp_path / "b",
+                       progress=False, on_chunk=kill)
+    resumed = training.train(_start(train_data, RECIPE, 7), train_data, val_data, key, RECIPE,
+                             ckpt_dir=tmp_path / "b", resume=True, progress=False)
+    assert resumed.resumed_from == 200 and int(resumed.state.step) == 300
+    for tree_a, tree_b in ((whole.state.heads, resumed.state.heads), (whole.best_heads, resumed.best_heads),
+                           (whole.state.opt_state, resumed.state.opt_state)):
+        for a, b in zip(jax.tree.leaves(tree_a), jax.tree.leaves(tree_b), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(whole.best_val_rms, resumed.best_val_rms)
+    assert [h["step"] for h in resumed.history] == [h["step"] for h in whole.history]
     with pytest.raises(HelijaxError, match="different recipe"):
-        training.fit(prepared, dataclasses.replace(RECIPE, steps=400), jax.random.PRNGKey(7),
-                     ckpt_dir=tmp_path / "b", resume=True, progress=False)
+        recipe = dataclasses.replace(RECIPE, steps=400)
+        training.train(_start(train_data, recipe, 7), train_data, val_data, key, recipe, ckpt_dir=tmp_path / "b",
+                       resume=True, progress=False)
 
 
-def test_nan_guard_stops_and_keeps_the_last_finite_state(prepared, tmp_path):
-    recipe = dataclasses.replace(RECIPE, optimizer="momentum", schedule="halve", learning_rate=1e8,
-                                 standardise=False, unit_gain=False)
+def test_nan_guard_stops_and_keeps_the_last_finite_state(data, tmp_path):
+    train_data, val_data = data
+    recipe = dataclasses.replace(RECIPE, optimizer="momentum", schedule="halve", learning_rate=1e8)
     with pytest.raises(training.TrainingDiverged, match="diverged") as err:
-        training.fit(prepared, recipe, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "c", progress=False)
+        training.train(_start(train_data, recipe, 0), train_data, val_data, jax.random.PRNGKey(0), recipe,
+                       ckpt_dir=tmp_path / "c", progress=False)
     assert all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree.leaves(err.value.state.heads))
     assert int(err.value.state.step) % recipe.chunk == 0
     assert str(int(err.value.state.step)) in os.listdir(tmp_path / "c")
