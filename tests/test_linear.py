@@ -249,15 +249,18 @@ def ordering_parts():
     Its Linear Lag vs Linear Accel margin on fv_z is small (≈ 6 % here, 2–6 %
     typical) and at this size flips for some split seeds, since u − τ u̇ already
     approximates the lagged control; Quadratic Lag wins by ~100×. Seeds are
-    fixed, so this is deterministic.
+    fixed, so this is deterministic. On the simulator (issue 3): the tiny preset
+    (38 parts) reverses the order (Linear Accel best; too few training parts,
+    test maneuvers unseen in training); 8 parts per maneuver (152) gives it.
     """
     from helijax.data.toy import make_toy_parts
 
     return make_toy_parts(seed=1, num_parts=40, part_s=6.0, rate_hz=100.0)
 
 
-def test_baseline_ordering_in_test_rms_fv_z(ordering_parts):
-    prep = pipeline.prepare(ordering_parts, rate_hz=50.0, horizon_s=0.5, seed=0)
+def _assert_ordering(parts):
+    """Linear Accel ≥ Linear Lag ≥ Quadratic Lag in test RMS of fv_z (Fig. 5, bottom); says by how much."""
+    prep = pipeline.prepare(parts, rate_hz=50.0, horizon_s=0.5, seed=0)
     test = prep.splits["test"]
     target = np.asarray(features.at_index(test.f, test.index))[:, 2]
     rms = {}
@@ -268,6 +271,10 @@ def test_baseline_ordering_in_test_rms_fv_z(ordering_parts):
     accel, lag, quad = rms["linear-accel"], rms["linear-lag"], rms["quadratic-lag"]
     assert accel >= lag, f"Linear Lag worse than Linear Accel on fv_z by {lag - accel:.4g} m/s² ({rms})"
     assert lag >= quad, f"Quadratic Lag worse than Linear Lag on fv_z by {quad - lag:.4g} m/s² ({rms})"
+
+
+def test_baseline_ordering_in_test_rms_fv_z(ordering_parts):
+    _assert_ordering(ordering_parts)
 
 
 def test_spec_metadata_is_static_for_jit(fitted_lag):
