@@ -86,7 +86,16 @@ def test_six_heads_are_independent(prep, init):
     assert delta[4] > 1e-3 and np.all(np.delete(delta, 4) == 0.0)
 
 
-@pytest.mark.parametrize("heads,training", [("shared", "block"), ("six", "joint")])
+def test_block_training_moves_only_eta(init):
+    """Block-coordinate (the paper's recipe): the optimiser sees η only; joint adds QL's coefficients."""
+    assert set(deep.trainable(init, "block")) == {"net"}
+    joint = deep.trainable(init, "joint")
+    assert set(joint) == {"net", "coef"} and joint["coef"] is init["base"].coef
+    moved = deep.merge(init, dict(joint, coef=joint["coef"] + 1.0))
+    np.testing.assert_allclose(moved["base"].coef, init["base"].coef + 1.0)
+
+
+@pytest.mark.parametrize("heads,training", [("six", "joint")])
 def test_fit_learns_what_quadratic_lag_cannot(prep, base, init, heads, training):
     """A short Adam run fits the non-QL term; block keeps P, Q frozen, joint moves them.
 
