@@ -52,7 +52,12 @@ TRAINING = ("block", "joint")
 
 @dataclasses.dataclass(frozen=True)
 class DeepConfig:
-    """Architecture and Adam recipe of ``relu-deep`` (defaults: the sweep's best on the toy, see the report)."""
+    """Architecture and Adam recipe of ``relu-deep``.
+
+    Defaults L = 2, M = 256, shared, block: the best one-step test RMS among the
+    shared/block points of ``make sweep-depth`` on the simulator's paper preset
+    (seed 0: 1.98 against 2.12 for L = 1 and 1.99 for L = 3).
+    """
 
     depth: int = 2  # hidden ReLU layers L (0: linear head on the standardised window)
     width: int = 256  # units per hidden layer M
