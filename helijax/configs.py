@@ -34,17 +34,19 @@ class StudyConfig:
 
 PAPER = StudyConfig(name="paper", sim_preset="paper")
 
+# Sized for CI: every ReLU stage uses one recipe (N = 16, 100 steps), so one compilation serves them all.
 TINY = StudyConfig(
     name="tiny",
     sim_preset="tiny",
-    relu_hidden_units=64,
-    relu_steps=300,
-    init_ablation_hidden_units=64,
-    fig7_units=8,
-    fig6_hidden_units=(8, 32),
+    relu_hidden_units=16,
+    relu_steps=100,
+    init_ablation_hidden_units=16,
+    fig3_parts=2,
+    fig7_units=4,
+    fig6_hidden_units=(16,),
     fig6_steps=100,
-    sweep_hidden_units=(8, 32),
-    sweep_horizon_s=(0.0, 0.2),
+    sweep_hidden_units=(16,),
+    sweep_horizon_s=(0.2,),
     sweep_steps=100,
     rollout_horizons_s=(0.5, 1.0),
 )

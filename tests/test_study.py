@@ -1,0 +1,75 @@
+"""End to end: `helijax reproduce` and the sweep scripts on a tiny data set, really run on the CPU."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from helijax import configs, study, sweeps
+from helijax.data import dataset
+
+CI = configs.TINY
+
+
+@pytest.fixture(scope="module")
+def toy_dir(tmp_path_factory, toy_parts):
+    path = tmp_path_factory.mktemp("data") / "toy"
+    dataset.save_dataset(toy_parts, path)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, toy_dir):
+    out = tmp_path_factory.mktemp("reports")
+    return study.run_study(CI, seed=0, recipe="fast", data_dir=toy_dir, out_root=str(out), progress=False)
+
+
+def test_reproduce_writes_report_metrics_and_figures(run_dir):
+    metrics = json.load(open(os.path.join(run_dir, "metrics.json")))
+    expected = {"linear-accel", "linear-lag", "quadratic-lag", "linear-lag-states", "relu-net", "relu-deep",
+                "relu-deep-multistep"}
+    assert set(metrics) == expected
+    for name, entry in metrics.items():
+        assert entry["split"] == "test" and entry["n_examples"] > 0
+        assert np.isfinite(entry["rms"]["overall"]) and entry["rms"]["overall"] > 0, name
+        assert set(entry["rollout"]["horizons"]) == {"0.5", "1"}, name
+    assert metrics["linear-accel"]["improvement_pct"]["overall"] == 0.0
+    # The toy's f is a lagged control plus asymmetric quadratic drag: inside Quadratic Lag's span,
+    # far outside Linear Acceleration's; and the control lag shows in the angular components.
+    assert metrics["quadratic-lag"]["rms"]["overall"] < 0.1 * metrics["linear-accel"]["rms"]["overall"]
+    assert metrics["linear-lag"]["rms"]["fw_x"] < 0.1 * metrics["linear-accel"]["rms"]["fw_x"]
+    summary = json.load(open(os.path.join(run_dir, "study.json")))
+    for fig in summary["figures"].values():
+        assert os.path.getsize(fig) > 10_000, fig
+    assert {"fig3", "fig4", "fig5", "fig5_components", "fig6", "fig7"} <= set(summary["figures"])
+    report = open(os.path.join(run_dir, "report.md")).read()
+    la = metrics["linear-accel"]["rms"]["fv_z"]
+    assert f"| Linear Acceleration, up-down (fv_z) test RMS [m/s²] | {la:.2f} | 6.62 |" in report
+    assert "## Wall time per stage" in report and "multi-step rollouts" in report
+
+
+def test_reproduce_cli_rejects_unknown_config(capsys):
+    from helijax import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["reproduce", "--config", "nope"])
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_sweep_scripts_run_on_tiny(tmp_path, toy_dir):
+    from experiments import sweep_hidden_units
+
+    out = str(tmp_path)
+    # the script parses and calls; the other two are called as the library functions they wrap
+    assert sweep_hidden_units.main(["--config", "tiny", "--data", toy_dir, "--out", out]) == 0
+    hu = json.load(open(os.path.join(out, "sweep_hidden_units.json")))
+    assert [r["hidden_units"] for r in hu["rows"]] == [16] and hu["rows"][0]["val_rms"] > 0
+    hz = sweeps.run_horizon(CI, data_dir=toy_dir, out_dir=out, progress=False)
+    assert hz["rows"][0]["num_lags"] == 10  # 0.2 s at 50 Hz
+    ab = sweeps.run_init(CI, data_dir=toy_dir, out_dir=out, progress=False)
+    # exemplar units straddle the data by construction: none starts always on or always off
+    assert ab["result"]["exemplar"]["useless_units_pct"] == 0.0
+    for name in ("sweep_hidden_units", "sweep_horizon", "ablate_init"):
+        assert os.path.getsize(os.path.join(out, f"{name}.png")) > 10_000
+        assert json.load(open(os.path.join(out, f"{name}.json")))["config"] == "tiny"
