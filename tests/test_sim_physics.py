@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from helijax import dynamics, rotations
-from helijax.sim import VehicleParams, analysis, true_accelerations
+from helijax.sim import VehicleParams, analysis, true_accelerations, vehicle
 
 DT = 0.001  # s, 1 kHz sampling of the open-loop responses (time constants of 20-110 ms)
 N = 800  # samples, 0.8 s; one length for every response so open_loop compiles once
@@ -107,3 +107,16 @@ def test_hidden_states_change_f(trim, params):
     _, _, fa = analysis.open_loop(y, u_N, params)
     _, _, fb = analysis.open_loop(y.replace(hidden=h.replace(gyro_int=h.gyro_int + 0.05)), u_N, params)
     assert abs(float(fb[50, 5] - fa[50, 5])) > 5.0  # 50 ms later
+
+
+def test_staged_rk4_equals_dynamics_rk4_step(trim, params):
+    """integrate_interval (one loop over RK4 stages) is the classical scheme of dynamics.rk4_step."""
+    y, u, _ = trim
+    y = y.replace(s=y.s.at[7:13].set(jnp.array([3.0, -1.0, 0.5, 0.4, -0.3, 0.8])))  # off trim
+    u = u + jnp.array([0.2, -0.1, 0.3, 0.1])
+    env = vehicle.Environment(wind=jnp.array([1.0, -0.5, 0.3]), vib_phases=jnp.array([0.1, 0.2, 0.3]))
+    loud = VehicleParams()  # with vibration: the azimuth state matters too
+    staged, _ = jax.jit(lambda yy: vehicle.integrate_interval(yy, u, env, 0.005, 1, loud))(y)
+    ref = jax.jit(lambda yy: vehicle.step(yy, u, env, 0.005, loud))(y)
+    for a, b in zip(jax.tree.leaves(staged), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)

@@ -43,7 +43,7 @@ def _part_setup(key, pp):
 def _initial_state(ref, azimuth, vp):
     """Start on the reference: its position, velocity and attitude, hidden states near trim."""
     f_world = ref.acc - jnp.array([0.0, 0.0, dynamics.GRAVITY])
-    q = pilot._attitude_target(ref, f_world)
+    q = pilot.attitude_target(ref, f_world)
     v = rotations.rotate_inverse(q, ref.vel)
     z_body = rotations.rotate(q, jnp.array([0.0, 0.0, 1.0]))
     thrust = -vp.mass * jnp.dot(f_world, z_body)

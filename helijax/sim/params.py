@@ -44,7 +44,7 @@ class VehicleParams:
     omega_nom: float = 188.5  # rad/s = 1800 rpm, governor set-point [S]
     collective_max: float = 0.21  # rad (±12°): full-stick collective of a 3D set-up [M]
     cyclic_max: float = 0.17  # rad (±10°): full-stick cyclic of a 3D set-up [M]
-    hub_stiffness: float = 42.0  # N m/rad, K_β: [G] 54 scaled by mass (stiffer 90-size head)
+    hub_stiffness: float = 42.0  # N m/rad, K_β: [G] has 54 (X-Cell); mass-scaled 32; 42 taken between [G/A]
     hub_height: float = 0.22  # m, rotor hub above CG: [G] 0.235
     flybar_lock: float = 0.8  # γ_fb, stabiliser-bar Lock number; τ_flap = 16/(γ_fb Ω) [G]
     cyclic_gain_lat: float = 4.2  # B_δlat, rad flap per rad cyclic (flybar mixing) [G]

@@ -81,7 +81,7 @@ def from_matrix(m):
     return rotations.normalize(pick)
 
 
-def _attitude_target(ref, f_world):
+def attitude_target(ref, f_world):
     """Desired attitude quaternion from the thrust direction (or explicit pitch) and heading."""
     heading = jnp.stack([jnp.cos(ref.yaw), jnp.sin(ref.yaw), 0.0 * ref.yaw])
     lateral = jnp.stack([-jnp.sin(ref.yaw), jnp.cos(ref.yaw), 0.0 * ref.yaw])
@@ -143,7 +143,7 @@ def raw_sticks(ref, s, pp, vp):
     r, q, v, w = dynamics.split_state(s)
     v_world = rotations.rotate(q, v)
     f_world = _desired_accel(ref, r, v_world, pp) - jnp.array([0.0, 0.0, dynamics.GRAVITY], r.dtype)
-    q_des = _attitude_target(ref, f_world)
+    q_des = attitude_target(ref, f_world)
     w_cmd = _rate_demand(ref, q, q_des, pp)
     z_body = rotations.rotate(q, jnp.array([0.0, 0.0, 1.0], r.dtype))
     thrust_acc = (1.0 - ref.thrust_w) * (-jnp.dot(f_world, z_body)) + ref.thrust_w * ref.thrust
