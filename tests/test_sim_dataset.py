@@ -104,3 +104,16 @@ def test_free_fall_chop_has_low_collective_and_small_specific_force(tiny):
 def test_unknown_preset_is_a_clear_error():
     with pytest.raises(HelijaxError, match="unknown simulator preset 'huge'"):
         simulate("huge", seed=0)
+
+
+def test_cli_writes_the_same_dataset(tiny, tmp_path, capsys):
+    from helijax.cli import main
+
+    assert main(["simulate", "--preset", "tiny", "--seed", "0", "--out", str(tmp_path / "d"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "38 parts" in out and "discarded and regenerated" in out
+    back = load_dataset(tmp_path / "d")
+    np.testing.assert_array_equal(back.f_obs, tiny.f_obs.astype(np.float32))
+    assert back.maneuver_names == maneuvers.NAMES
+    assert main(["simulate", "--preset", "huge", "--out", str(tmp_path / "e")]) == 2
+    assert "unknown simulator preset 'huge'" in capsys.readouterr().err
