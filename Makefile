@@ -15,7 +15,7 @@ RECIPE ?= fast
 OUT    ?= reports
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test lint bench reproduce simulate sweep-hidden-units sweep-horizon ablate-init clean
+.PHONY: help setup test lint bench reproduce simulate sweep-hidden-units sweep-horizon ablate-init sweep-depth clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -48,6 +48,9 @@ sweep-horizon: ## lag models and ReLU against the horizon H
 
 ablate-init: ## gaussian vs exemplar initialisation (paper Section V-C, Fig. 4)
 	$(PY) -m experiments.ablate_init --config $(CONFIG) --seed $(SEED) --out $(OUT) $(if $(DATA),--data $(DATA))
+
+sweep-depth: ## beyond the paper: relu-deep depth/heads/training and K-step fine-tunes, with rollouts
+	$(PY) -m experiments.sweep_depth --config $(CONFIG) --seed $(SEED) --out $(OUT) $(if $(DATA),--data $(DATA))
 
 clean: ## remove generated data, runs, reports and benchmark results
 	rm -rf data runs reports bench .pytest_cache

@@ -14,7 +14,8 @@ import os
 import platform
 import time
 
-BENCHMARKS = ("import_stanford", "simulate", "relu_step", "baselines")  # module names under experiments.benchmarks, run in this order
+# module names under experiments.benchmarks, run in this order
+BENCHMARKS = ("import_stanford", "simulate", "relu_step", "baselines", "rollout")
 
 
 def machine() -> dict:

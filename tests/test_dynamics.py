@@ -121,8 +121,10 @@ def test_jacobian_matches_finite_differences():
         s64, f64 = s.astype(jnp.float64), f.astype(jnp.float64)
         J = jax.jit(jax.jacrev(D.state_derivative))(s64, f64)
         eps = 1e-6
-        fd = jax.jit(jax.vmap(lambda e: (D.state_derivative(s64 + eps * e, f64) - D.state_derivative(s64 - eps * e, f64))
-                      / (2 * eps), out_axes=1))(jnp.eye(13))
+        def central(e):
+            return (D.state_derivative(s64 + eps * e, f64) - D.state_derivative(s64 - eps * e, f64)) / (2 * eps)
+
+        fd = jax.jit(jax.vmap(central, out_axes=1))(jnp.eye(13))
     np.testing.assert_allclose(J, fd, atol=1e-7)
     # ∂v̇/∂f_v is the identity: the learned accelerations enter Eq. 1 additively.
     Jf = jax.jacrev(D.state_derivative, argnums=1)(s, f)
@@ -134,7 +136,7 @@ def test_jit_vmap_composition_equals_loop():
     states = jax.vmap(lambda q: make_state(q, v=(1.0, 2.0, 3.0), w=(0.1, 0.2, 0.3)))(qs)
     fs = jnp.ones((len(ATTITUDES), 6))
     batched = jax.jit(jax.vmap(D.state_derivative))(states, fs)
-    looped = jnp.stack([D.state_derivative(s, f) for s, f in zip(states, fs)])
+    looped = jnp.stack([D.state_derivative(s, f) for s, f in zip(states, fs, strict=True)])
     np.testing.assert_allclose(batched, looped, rtol=1e-5, atol=1e-5)  # jit may fuse differently
 
 

@@ -51,7 +51,7 @@ def test_euler_round_trip_and_roll_direction():
     roll, yaw = rng.uniform(-3, 3, 32), rng.uniform(-3, 3, 32)
     pitch = rng.uniform(-1.5, 1.5, 32)
     out = R.to_euler(R.from_euler(roll, pitch, yaw))
-    for got, want in zip(out, (roll, pitch, yaw)):
+    for got, want in zip(out, (roll, pitch, yaw), strict=True):
         np.testing.assert_allclose(got, want, atol=2e-5)
     # Positive roll (right wing down) takes body +y (right) towards world +z (down).
     q = R.from_euler(0.3, 0.0, 0.0)
