@@ -123,9 +123,27 @@ def _fly_chunk(carry0_C, xs_C, pp_C, n_warm, n_log, dt, substeps, vp):
     return jax.vmap(run)(carry0_C, xs_C, pp_C)
 
 
+_PREPARE_COMPILED = {}  # signature -> executable of _prepare_chunk
+
+
+def _prepare(keys_C, maneuver_C, n_warm, n_log, dt, vp, pp):
+    """:func:`_prepare_chunk`, compiled without XLA's backend optimisations.
+
+    The preparation is a few cheap vectorised passes (0.1 s per chunk either way), but
+    optimising its large graph (19 maneuver branches) took ~60 % of its compile time.
+    """
+    args = (keys_C, maneuver_C, vp, pp)
+    sig = (n_warm, n_log, dt, jax.tree.structure(args),
+           tuple((np.shape(x), jnp.asarray(x).dtype) for x in jax.tree.leaves(args)))
+    if sig not in _PREPARE_COMPILED:
+        lowered = _prepare_chunk.lower(keys_C, maneuver_C, n_warm=n_warm, n_log=n_log, dt=dt, vp=vp, pp=pp)
+        _PREPARE_COMPILED[sig] = lowered.compile(compiler_options={"xla_backend_optimization_level": 0})
+    return _PREPARE_COMPILED[sig](keys_C, maneuver_C, vp=vp, pp=pp)
+
+
 def _simulate_chunk(keys_C, maneuver_C, n_warm, n_log, dt, substeps, vp, pp):
     """Simulate a chunk of parts: ``(outputs, departed[C])`` as device arrays."""
-    carry0, xs, pp_C = _prepare_chunk(keys_C, maneuver_C, n_warm, n_log, dt, vp, pp)
+    carry0, xs, pp_C = _prepare(keys_C, maneuver_C, n_warm, n_log, dt, vp, pp)
     return _fly_chunk(carry0, xs, pp_C, n_warm, n_log, dt, substeps, vp)
 
 
