@@ -22,7 +22,7 @@ help: ## list the targets
 
 setup: ## create .venv and install helijax with its pinned dependencies (-e .[dev])
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/pip install --upgrade pip
+	$(VENV)/bin/pip install pip==26.3
 	$(VENV)/bin/pip install -c .ci/constraints.txt -e '.[dev]'
 
 test: ## run the test suite on the CPU (what CI runs)
