@@ -22,6 +22,16 @@ Whole-schedule wall times are extrapolated from measured steps/s (stated as such
 Peak memory is the process's max RSS after a short ``paper``-recipe fit on a
 paper-size synthetic data set (318 train parts × 951 samples ≈ 294 k examples).
 Device-agnostic: runs on whatever ``jax.devices()[0]`` is.
+
+Recorded 2026-12-14, 2-core CPU *shared with other jobs* (roofline 193 GF/s at the start,
+92 at the end of the run, so only ratios inside one run mean anything), ms/step medians:
+library (gather + SGD, scan 100) 37.5; vmap_HDN on pre-drawn windows 33.5 (gather costs
+~12 %); layout_HND 42.6; layout_DHN 72.6; shared_batch 77.0; bf16 momentum 46.5;
+bf16 matmul 31.1; adam 43.9; scan 10: 36.4; one step per call 43.3 donated, 62.2 not.
+Stacked [H, D, N] with per-head batches, fp32, donation and a long scan is the best
+fp32 configuration measured; bf16 operands were not slower here (machine-facts says they
+are on an idle machine) and are not used, to keep the paper's fp32 maths.
+Peak RSS of a paper-recipe fit on 294 k training windows: 1.69 GB.
 """
 
 from __future__ import annotations
