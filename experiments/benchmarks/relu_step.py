@@ -222,10 +222,10 @@ def run(quick: bool) -> dict:
     rows = [library_variant(B, D, N, scan, reps)]
     if not quick:
         rows.append(library_variant(B, D, N, scan, reps, "fast"))
-    specs = [("vmap_HDN", {}), ("layout_HND", {"layout": "HND"}), ("bf16_momentum", {"acc_dtype": jnp.bfloat16}),
-             ("shared_batch", {"shared": True})]
+    specs = [("vmap_HDN", {}), ("layout_HND", {"layout": "HND"})]
     if not quick:
-        specs += [("layout_DHN", {"layout": "DHN"}), ("shared_batch_DHN", {"shared": True, "layout": "DHN"}),
+        specs += [("bf16_momentum", {"acc_dtype": jnp.bfloat16}), ("shared_batch", {"shared": True}),
+                  ("layout_DHN", {"layout": "DHN"}), ("shared_batch_DHN", {"shared": True, "layout": "DHN"}),
                   ("bf16_matmul", {"dtype": jnp.bfloat16}), ("adam", {"opt": "adam"})]
     for name, kw in specs:
         rows.append(time_variant(name, B, D, N, scan, reps, X_ExD, R_ExH, **kw))
