@@ -1,4 +1,4 @@
-"""`helijax evaluate RUN [RUN ...] --data DIR`: metrics of fitted runs (issue 5).
+"""`helijax evaluate RUN [RUN ...] --data DIR`: metrics of fitted runs.
 
 Each RUN gets ``metrics.json`` and ``metrics.md``; with ``--out`` the runs are
 also written side by side there, with improvement % over linear-accel.
@@ -17,7 +17,7 @@ from helijax.errors import HelijaxError
 
 
 def register(sub):
-    p = sub.add_parser("evaluate", help="evaluate fitted runs, write metrics.json and metrics.md (issue 5)")
+    p = sub.add_parser("evaluate", help="evaluate fitted runs, write metrics.json and metrics.md")
     p.add_argument("runs", nargs="+", metavar="RUN", help="run directories written by 'helijax fit'")
     p.add_argument("--data", required=True, help="dataset directory the runs were fitted on")
     p.add_argument("--split", default="test", choices=("train", "val", "test"), help="split to evaluate (default test)")

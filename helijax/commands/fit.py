@@ -1,4 +1,4 @@
-"""`helijax fit MODEL --data DIR --out RUN`: fit a registry model and save it in RUN (issues 5, 6).
+"""`helijax fit MODEL --data DIR --out RUN`: fit a registry model and save it in RUN.
 
 RUN holds ``model.json`` (model name, the data's hash and path, how the data
 was prepared, the config) and whatever the model's ``save`` writes. Generic
@@ -20,7 +20,7 @@ MODEL_JSON = "model.json"
 
 
 def register(sub):
-    p = sub.add_parser("fit", help="fit a model to a data set (issues 5, 6)")
+    p = sub.add_parser("fit", help="fit a model to a data set")
     p.add_argument("model", metavar="MODEL", help=f"one of: {', '.join(models.MODEL_NAMES)}")
     p.add_argument("--data", required=True, help="dataset directory (helijax format)")
     p.add_argument("--out", required=True, help="run directory to write (created)")

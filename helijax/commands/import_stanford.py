@@ -1,4 +1,4 @@
-"""`helijax import-stanford SRC --out DIR`: Stanford helicopter logs -> a helijax data set (issue 4).
+"""`helijax import-stanford SRC --out DIR`: Stanford helicopter logs -> a helijax data set.
 
 Flags only; the work is :func:`helijax.data.stanford.import_to_dataset`.
 """
@@ -11,7 +11,7 @@ import dataclasses
 def register(sub):
     p = sub.add_parser(
         "import-stanford",
-        help="import Stanford helicopter logs into a helijax data set (issue 4)",
+        help="import Stanford helicopter logs into a helijax data set",
         description="Parse one directory per flight (smoother.txt, controls.txt), compute f̃ with the "
         "Eq. 1 inverse at 100 Hz, decimate to --rate with an anti-alias filter and write 10 s parts. "
         "Layout and rules: data_specs/stanford.md.",

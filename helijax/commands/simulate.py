@@ -1,4 +1,4 @@
-"""`helijax simulate`: generate a simulator data set (issue 3)."""
+"""`helijax simulate`: generate a simulator data set."""
 
 from __future__ import annotations
 
