@@ -22,6 +22,7 @@ class StudyConfig:
     relu_recipe: str = "fast"  # ReLU training recipe: "fast" (ours) or "paper" (Section V-B)
     relu_steps: int | None = None  # override the recipe's step count (None: the recipe's own)
     init_ablation_hidden_units: int = 2500  # N for gaussian-vs-exemplar (paper used 5000)
+    init_ablation_steps: int | None = 5000  # ReLU steps of each init-ablation run (None: the main run's)
     fig3_parts: int = 3  # test parts shown in Fig. 3
     fig7_units: int = 12  # hidden units shown in Fig. 7
     fig6_hidden_units: tuple[int, ...] = (10, 100, 500, 1000, 2500)  # N grid of reproduce's Fig. 6, units
@@ -41,6 +42,7 @@ TINY = StudyConfig(
     relu_hidden_units=16,
     relu_steps=100,
     init_ablation_hidden_units=16,
+    init_ablation_steps=100,
     fig3_parts=2,
     fig7_units=4,
     fig6_hidden_units=(16,),

@@ -188,10 +188,13 @@ def run_study(config: configs.StudyConfig, *, seed: int = 0, recipe: str = "fast
                                                           prepared.maneuver_names, "test")
     relu.save(relu_params, os.path.join(run_dir, "relu-net"))
 
-    same = config.init_ablation_hidden_units == main_recipe.hidden_units and main_recipe.init == "exemplar"
+    ablation_steps = config.relu_steps if config.init_ablation_steps is None else config.init_ablation_steps
+    # the main run doubles as the exemplar arm when the ablation's recipe is exactly its recipe
+    same = sweeps.relu_recipe(config, recipe, hidden_units=config.init_ablation_hidden_units,
+                              steps=ablation_steps) == main_recipe
     reuse = {"exemplar": relu_params} if same else None
     ablation = stages.run("init ablation (gaussian vs exemplar)", sweeps.ablate_init, prepared, config, recipe,
-                          config.init_ablation_hidden_units, config.relu_steps, jax.random.fold_in(key, 2),
+                          config.init_ablation_hidden_units, ablation_steps, jax.random.fold_in(key, 2),
                           progress, trained=reuse)
     sweep = stages.run("hidden-unit sweep (Fig. 6)", sweeps.sweep_hidden_units, prepared, config, recipe,
                        config.fig6_hidden_units, config.fig6_steps, jax.random.fold_in(key, 3))

@@ -199,7 +199,8 @@ def run_init(config, seed=0, recipe="fast", data_dir=None, out_dir="reports", ca
              progress=True) -> dict:
     """`make ablate-init`: gaussian vs exemplar at ``config.init_ablation_hidden_units``."""
     _, path, prepared = _prepared(config, seed, data_dir, cache_root, progress)
-    result = ablate_init(prepared, config, recipe, config.init_ablation_hidden_units, config.relu_steps,
+    steps = config.relu_steps if config.init_ablation_steps is None else config.init_ablation_steps
+    result = ablate_init(prepared, config, recipe, config.init_ablation_hidden_units, steps,
                          jax.random.PRNGKey(seed), progress)
     png = plots.fig4_activity({k: np.asarray(result[k]["activity"]) for k in ("gaussian", "exemplar")},
                               os.path.join(out_dir, "ablate_init.png"))
