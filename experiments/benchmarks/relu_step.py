@@ -23,15 +23,16 @@ Peak memory is the process's max RSS after a short ``paper``-recipe fit on a
 paper-size synthetic data set (318 train parts × 951 samples ≈ 294 k examples).
 Device-agnostic: runs on whatever ``jax.devices()[0]`` is.
 
-Recorded 2026-12-14, 2-core CPU *shared with other jobs* (roofline 193 GF/s at the start,
-92 at the end of the run, so only ratios inside one run mean anything), ms/step medians:
-library (gather + SGD, scan 100) 37.5; vmap_HDN on pre-drawn windows 33.5 (gather costs
-~12 %); layout_HND 42.6; layout_DHN 72.6; shared_batch 77.0; bf16 momentum 46.5;
-bf16 matmul 31.1; adam 43.9; scan 10: 36.4; one step per call 43.3 donated, 62.2 not.
-Stacked [H, D, N] with per-head batches, fp32, donation and a long scan is the best
-fp32 configuration measured; bf16 operands were not slower here (machine-facts says they
-are on an idle machine) and are not used, to keep the paper's fp32 maths.
-Peak RSS of a paper-recipe fit on 294 k training windows: 1.69 GB.
+Recorded 2026-12-14 02:15 UTC by `make bench` on the 2-core CPU with no other job running
+(roofline 206 GF/s before, 269 after the run), ms/step medians: library (gather + SGD momentum,
+scan 100) 22.1 (40 % of roofline), library with Adam (fast recipe) 21.2; vmap_HDN on pre-drawn
+windows 17.5 (50 %; so the per-step window gather costs ~20 %); layout_HND 19.7; layout_DHN 27.5;
+shared batch 42.8; bf16 momentum 20.9; bf16 matmul 22.8; adam 27.8; one step per call 26.8
+donated, 24.9 not. Paper schedule (200 000 steps) extrapolated: 74 min (82 with validation);
+fast recipe (20 000 steps): 7 min (11 with validation). Peak RSS of a paper-recipe fit on
+294 k training windows: 2.08 GB. machine-facts.md measures a bare jitted matmul at these
+shapes (100×390 @ 390×2500) at ~156 GF/s, i.e. ~60 % of the large-matmul roofline: the 80 %
+target needs a different lowering of the six heads, not tuning of this one.
 """
 
 from __future__ import annotations
