@@ -32,6 +32,7 @@ import optax
 from flax import struct
 
 from helijax import features
+from helijax.data import pipeline
 from helijax.errors import HelijaxError
 from helijax.models import pad_chunk, relu
 
@@ -243,12 +244,7 @@ def _residual_chunk(base, xy, f, index_E2, num_lags):
 
 def window_moments(split, chunk: int = 16384):
     """Mean and 1/std of every window feature over the examples of ``split`` (a constant feature gets 1/std = 1)."""
-    total, total_sq = 0.0, 0.0
-    for s in range(0, split.num_examples, chunk):
-        p = np.asarray(features.flat_window(split.xy, split.index[s : s + chunk], split.num_lags), np.float64)
-        total, total_sq = total + p.sum(0), total_sq + (p**2).sum(0)
-    mean = total / split.num_examples
-    std = np.sqrt(np.maximum(total_sq / split.num_examples - mean**2, 0.0))
+    mean, std = pipeline.window_mean_std(split, chunk)
     inv_std = np.where(std > 1e-6 * (1.0 + np.abs(mean)), 1.0 / np.maximum(std, 1e-30), 1.0)
     return mean.astype(np.float32), inv_std.astype(np.float32)
 

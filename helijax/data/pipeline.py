@@ -153,3 +153,16 @@ def prepare(parts: Parts, rate_hz: float = 50.0, horizon_s: float = 0.5, seed: i
         maneuver_names=parts.maneuver_names,
         dropped_parts=int(dropped),
     )
+
+
+def window_mean_std(split: Split, chunk: int = 16384) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (float64, ``[D]``) of every flat-window column over ``split``'s examples.
+
+    Accumulated over chunks of examples so no split's windows are ever all in memory.
+    """
+    total, total_sq = 0.0, 0.0
+    for s in range(0, split.num_examples, chunk):
+        p = np.asarray(features.flat_window(split.xy, split.index[s : s + chunk], split.num_lags), np.float64)
+        total, total_sq = total + p.sum(0), total_sq + (p**2).sum(0)
+    mean = total / split.num_examples
+    return mean, np.sqrt(np.maximum(total_sq / split.num_examples - mean**2, 0.0))

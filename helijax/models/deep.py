@@ -42,6 +42,7 @@ import numpy as np
 import optax
 
 from helijax import features
+from helijax.data import pipeline
 from helijax.errors import HelijaxError
 from helijax.models import ModelSpec, linear, predict_split
 
@@ -184,12 +185,7 @@ def train_chunk(state, data, key, config: DeepConfig, length: int, num_lags: int
 
 def window_moments(split, chunk: int = 16384):
     """Mean and inverse std of every flat-window column over ``split``'s examples (s = 0 for constant columns)."""
-    total, total_sq, n = 0.0, 0.0, 0
-    for s in range(0, split.num_examples, chunk):
-        p = np.asarray(features.flat_window(split.xy, split.index[s : s + chunk], split.num_lags), np.float64)
-        total, total_sq, n = total + p.sum(0), total_sq + (p**2).sum(0), n + p.shape[0]
-    mean = total / n
-    std = np.sqrt(np.maximum(total_sq / n - mean**2, 0.0))
+    mean, std = pipeline.window_mean_std(split, chunk)
     inv = np.where(std > 1e-6 * max(std.max(), 1.0), 1.0 / np.maximum(std, 1e-30), 0.0)
     return jnp.asarray(mean, jnp.float32), jnp.asarray(inv, jnp.float32)
 
