@@ -148,6 +148,22 @@ def figure_7(out_dir, prepared, relu_params, key, num_units: int) -> str:
 # ----------------------------------------------------------------------------- the study
 
 
+class Results:
+    """Every fitted model of a study with its test-split predictions and metrics, by name."""
+
+    def __init__(self, prepared):
+        self.prepared, self.test = prepared, prepared.splits["test"]
+        self.target = np.asarray(features.at_index(self.test.f, self.test.index))
+        self.fitted, self.preds, self.metrics = {}, {}, {}
+
+    def add(self, name, spec, params):
+        """Predict the test split with a fitted model and keep its predictions and metrics."""
+        self.fitted[name] = (spec, params)
+        self.preds[name] = spec.predict(params, self.test)
+        self.metrics[name] = evaluation.evaluate_predictions(
+            self.preds[name], self.target, self.test.example_maneuver(), self.prepared.maneuver_names, "test")
+
+
 def run_study(config: configs.StudyConfig, *, seed: int = 0, recipe: str = "fast", data_dir: str | None = None,
               out_root: str = "reports", cache_root: str = "data", progress: bool = True,
               extensions: bool = True) -> str:
@@ -163,17 +179,12 @@ def run_study(config: configs.StudyConfig, *, seed: int = 0, recipe: str = "fast
     os.makedirs(run_dir, exist_ok=True)
     prepared = stages.run("protocol (50 Hz, H, split by part)", pipeline.prepare, parts, config.rate_hz,
                           config.horizon_s, seed, config.split_sizes)
-    test = prepared.splits["test"]
-    target = np.asarray(features.at_index(test.f, test.index))
-    fitted, metrics, preds = {}, {}, {}
+    res = Results(prepared)
 
     def fit_baselines():
         for name in BASELINES:
             spec = models.get(name)
-            fitted[name] = (spec, spec.fit(prepared, None, None))
-            preds[name] = spec.predict(fitted[name][1], test)
-            metrics[name] = evaluation.evaluate_predictions(preds[name], target, test.example_maneuver(),
-                                                            prepared.maneuver_names, "test")
+            res.add(name, spec, spec.fit(prepared, None, None))
 
     stages.run("baselines (Eq. 3-5, extended Linear Lag)", fit_baselines)
 
@@ -181,11 +192,7 @@ def run_study(config: configs.StudyConfig, *, seed: int = 0, recipe: str = "fast
     relu_params, relu_report, relu_s = stages.run(f"relu-net (N = {main_recipe.hidden_units}, {recipe})",
                                                   sweeps.fit_relu, prepared, main_recipe,
                                                   jax.random.fold_in(key, 1), progress)
-    spec = models.get("relu-net")
-    fitted["relu-net"] = (spec, relu_params)
-    preds["relu-net"] = spec.predict(relu_params, test)
-    metrics["relu-net"] = evaluation.evaluate_predictions(preds["relu-net"], target, test.example_maneuver(),
-                                                          prepared.maneuver_names, "test")
+    res.add("relu-net", models.get("relu-net"), relu_params)
     relu.save(relu_params, os.path.join(run_dir, "relu-net"))
 
     ablation_steps = config.relu_steps if config.init_ablation_steps is None else config.init_ablation_steps
@@ -201,12 +208,11 @@ def run_study(config: configs.StudyConfig, *, seed: int = 0, recipe: str = "fast
     extra = {}
     if extensions:
         extra = stages.run("beyond the paper: relu-deep, multi-step fine-tune", fit_extensions, prepared, config,
-                           key, fitted, metrics, preds, target)
-        extra["rollout"] = stages.run("multi-step rollouts of every model", rollouts, prepared, config, fitted,
-                                      metrics)
-    metrics = evaluation.with_improvement(metrics)
-    figs = stages.run("figures", make_figures, run_dir, prepared, metrics, preds, target, relu_params, ablation,
-                      sweep, extra, config, key)
+                           key, res)
+        extra["rollout"] = stages.run("multi-step rollouts of every model", rollouts, prepared, config, res)
+    metrics = evaluation.with_improvement(res.metrics)
+    figs = stages.run("figures", make_figures, run_dir, prepared, metrics, res.preds, res.target, relu_params,
+                      ablation, sweep, extra, config, key)
     summary = {"config": dataclasses.asdict(config), "seed": seed, "recipe": dataclasses.asdict(main_recipe),
                "data": data_path, "data_meta": _jsonable(parts.meta), "num_parts": parts.num_parts,
                "split_parts": {k: s.parts.num_parts for k, s in prepared.splits.items()},
@@ -225,12 +231,11 @@ def run_study(config: configs.StudyConfig, *, seed: int = 0, recipe: str = "fast
     return run_dir
 
 
-def fit_extensions(prepared, config, key, fitted, metrics, preds, target) -> dict:
+def fit_extensions(prepared, config, key, res: Results) -> dict:
     """relu-deep and its multi-step fine-tune (issue 8), evaluated like every other model."""
     from helijax import models, multistep
     from helijax.models import deep
 
-    test = prepared.splits["test"]
     spec = models.get("relu-deep")
     deep_cfg = deep.DeepConfig.tiny() if config.name == "tiny" else deep.DeepConfig()
     t0 = time.perf_counter()
@@ -242,24 +247,21 @@ def fit_extensions(prepared, config, key, fitted, metrics, preds, target) -> dic
     t0 = time.perf_counter()
     tuned = multistep.fine_tune(params, prepared, ms_cfg, jax.random.fold_in(key, 5))
     out["relu-deep-multistep"] = {"config": _jsonable(dataclasses.asdict(ms_cfg)), "seconds": time.perf_counter() - t0}
-    for name, p in (("relu-deep", params), ("relu-deep-multistep", tuned)):
-        fitted[name] = (spec, p)
-        preds[name] = spec.predict(p, test)
-        metrics[name] = evaluation.evaluate_predictions(preds[name], target, test.example_maneuver(),
-                                                        prepared.maneuver_names, "test")
+    res.add("relu-deep", spec, params)
+    res.add("relu-deep-multistep", spec, tuned)
     return out
 
 
-def rollouts(prepared, config, fitted, metrics) -> dict:
+def rollouts(prepared, config, res: Results) -> dict:
     """Multi-step rollouts of every fitted model on the test split; adds a ``rollout`` block to each metrics entry."""
     from helijax import rollout
 
     rcfg = rollout.RolloutConfig(horizon_s=max(config.rollout_horizons_s),
                                  report_horizons_s=tuple(config.rollout_horizons_s))
-    block = rollout.evaluate_models({m: (spec.predict_window, p) for m, (spec, p) in fitted.items()},
+    block = rollout.evaluate_models({m: (spec.predict_window, p) for m, (spec, p) in res.fitted.items()},
                                     prepared.splits["test"], prepared.maneuver_names, rcfg)
     for m, b in block["models"].items():
-        metrics[m]["rollout"] = b
+        res.metrics[m]["rollout"] = b
     return {"config": block["config"], "total_wall_s": block["total_wall_s"]}
 
 
