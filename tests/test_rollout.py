@@ -1,5 +1,6 @@
 """Tests of the multi-step rollout engine (helijax.rollout, issue 8)."""
 
+import functools
 import json
 
 import jax
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 from helijax import dynamics, features, rollout
-from helijax.data import pipeline
+from helijax.data import pipeline, toy
 from helijax.data.dataset import Parts
 from helijax.data.toy import _accel
 
@@ -104,27 +105,11 @@ def _pred_true(fn, split, cfg, params=None):
 _TAU, _SUB = 0.005, 4  # s, control lag of the high-rate toy; RK4 substeps per sample
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnums=1)
 def _lagged_toy(u_PT4, dt):
-    """Eq. 1 driven by the toy's f(v, ω, z) with ż = (u − z)/τ, u held per sample, 4 RK4 substeps."""
-    h = dt / _SUB
-
-    def deriv(y, u):
-        s, z = y
-        return dynamics.state_derivative(s, _accel(s[7:10], s[10:13], z)), (u - z) / _TAU
-
-    def step(y, u):
-        for _ in range(_SUB):
-            y = dynamics.rk4_step(lambda yy: deriv(yy, u), y, h)
-        y = (dynamics.renormalize(y[0]), y[1])
-        return y, (y[0], _accel(y[0][7:10], y[0][10:13], y[1]))
-
-    def one(u_T4):
-        s0 = dynamics.join_state(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), jnp.zeros(3), jnp.zeros(3))
-        y0 = (s0, jnp.zeros(4))
-        return jax.lax.scan(step, y0, u_T4)[1]
-
-    return jax.vmap(one)(u_PT4)
+    """The toy vehicle (``toy.fly``) with a 5 ms control lag, one part per row of controls."""
+    s_PT, f_PT, _ = jax.vmap(lambda u: toy.fly(u, dt, _TAU, _SUB))(u_PT4)
+    return s_PT, f_PT
 
 
 def _lag_reconstruction_model(rate_hz):

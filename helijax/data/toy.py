@@ -42,8 +42,12 @@ def _controls(key, num_steps, dt):
     return jnp.clip(u, -1.0, 1.0)
 
 
-def _one_part(key, num_steps, dt, tau_s, substeps):
-    u_T = _controls(key, num_steps, dt)
+def fly(u_T, dt, tau_s, substeps):
+    """Eq. 1 driven by the toy's f with control lag ż = (u − z)/τ, u held per sample.
+
+    ``substeps`` RK4 steps per sample of ``dt``; returns the logged states ``[T, 13]``,
+    true f ``[T, 6]`` and lag states ``[T, 4]`` (each after applying ``u_t``).
+    """
     h = dt / substeps
 
     def deriv(y, u):
@@ -58,7 +62,12 @@ def _one_part(key, num_steps, dt, tau_s, substeps):
 
     s0 = dynamics.join_state(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), jnp.zeros(3), jnp.zeros(3))
     _, (s_T, f_T, z_T) = jax.lax.scan(step, (s0, jnp.zeros(4)), u_T)
-    return s_T, f_T, z_T, u_T
+    return s_T, f_T, z_T
+
+
+def _one_part(key, num_steps, dt, tau_s, substeps):
+    u_T = _controls(key, num_steps, dt)
+    return (*fly(u_T, dt, tau_s, substeps), u_T)
 
 
 def make_toy_parts(seed: int = 0, num_parts: int = 12, part_s: float = 4.0, rate_hz: float = 100.0,
