@@ -1,7 +1,7 @@
 """Data-parallel training over several devices with ``jax.sharding`` (a 1-D mesh over the batch axis).
 
 The six heads' parameters and the training data are replicated on every device;
-each step's minibatch ``[H, B, D]`` is split along B, so each device computes
+each step's minibatch ``[H, B, D]`` (and its transpose ``[H, D, B]``) is split along B, so each device computes
 the forward pass and weight gradient of B / devices examples and XLA inserts
 the all-reduce of the gradients. The same code runs on one CPU, several GPUs or
 several hosts: only the mesh changes.
@@ -45,8 +45,11 @@ def replicate(mesh: Mesh, tree):
     return jax.device_put(tree, replicated(mesh))
 
 
-def shard_batch(mesh: Mesh, x_HxBxD, r_HxB):
-    """Constrain a minibatch to be split along B over the mesh (inside jit)."""
-    x = jax.lax.with_sharding_constraint(x_HxBxD, NamedSharding(mesh, PartitionSpec(None, BATCH_AXIS, None)))
-    r = jax.lax.with_sharding_constraint(r_HxB, NamedSharding(mesh, PartitionSpec(None, BATCH_AXIS)))
-    return x, r
+def shard_batch(mesh: Mesh, x_HxBxD, xT_HxDxB, r_HxB):
+    """Constrain a minibatch (both layouts of its windows, and its targets) to be split along B (inside jit)."""
+    def split(a, axis):
+        spec = [None] * a.ndim
+        spec[axis] = BATCH_AXIS
+        return jax.lax.with_sharding_constraint(a, NamedSharding(mesh, PartitionSpec(*spec)))
+
+    return split(x_HxBxD, 1), split(xT_HxDxB, 2), split(r_HxB, 1)

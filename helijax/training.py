@@ -13,6 +13,16 @@ Loss scaling: the loss of a head is the *mean* squared error over its minibatch
 (Eq. 2 with T = B); the six heads' losses are summed, which leaves each head's
 gradient equal to that of its own sub-problem.
 
+Lowering (what makes the step fast on a CPU, measured in experiments/benchmarks/relu_step.py):
+minibatches for up to ``DRAW_STEPS`` steps are drawn by one jitted call and handed
+to the jitted ``lax.scan`` in both layouts, ``x [H, B, D]`` and ``xᵀ [H, D, B]``, so
+the forward pass and the weight gradient are each one canonical batched matmul
+(XLA folds an in-graph transpose into the dot and then picks a slow kernel); the
+gradient is written out by hand for the same reason. With ``matmul_dtype =
+"bfloat16"`` both matmuls take bf16 operands with fp32 accumulation, against a
+bf16 copy of W refreshed after every update; parameters, optimiser state and the
+loss stay fp32.
+
 Axis legend: H heads (6), B minibatch, E examples, D window width, N hidden units.
 """
 
@@ -23,6 +33,8 @@ import functools
 import json
 import math
 import os
+import time
+import warnings
 from typing import Callable
 
 import jax
@@ -64,6 +76,10 @@ class Recipe:
     checkpoint_every: int = 10_000  # steps between orbax checkpoints (and one at the end)
     max_to_keep: int = 2  # checkpoints kept on disk
     exemplar_pool: int = 65_536  # training windows gathered to draw exemplars from
+    # Operand type of the two big matmuls of a step (fp32 accumulation either way):
+    # "bfloat16" (1.7x faster on the AVX-512-bf16 CI CPU) | "float32". A backend that
+    # cannot run bf16 matmuls falls back to float32 with a warning (runnable_recipe).
+    matmul_dtype: str = "float32"
 
     @classmethod
     def paper(cls, **overrides) -> "Recipe":
@@ -81,8 +97,12 @@ class Recipe:
         therefore use 1e-9 (the paper's value scaled by 1/10 for our input units) and
         keep everything else literal. Data with larger windows may need less: the NaN
         guard stops such a run with a message; pass ``--learning-rate``.
+
+        The two big matmuls take bf16 operands (fp32 accumulation, fp32 parameters
+        and momentum): on the paper preset, 3 000 steps end at a mean validation RMS
+        of 1.25096 against 1.25093 with fp32 matmuls, and the step is 1.7x faster.
         """
-        return dataclasses.replace(cls(name="paper"), **overrides)
+        return dataclasses.replace(cls(name="paper", matmul_dtype="bfloat16"), **overrides)
 
     @classmethod
     def fast(cls, **overrides) -> "Recipe":
@@ -91,16 +111,19 @@ class Recipe:
         Measured on the simulator's paper preset (N = 500, mean validation RMS over
         the six components): fast at 2 000 steps 1.92, paper at 20 000 steps 3.86
         (Quadratic Lag 4.39); fast passes paper's 20 000-step level before step 400.
+        bf16 matmuls as in ``paper`` (N = 2500, 4 000 steps: mean validation RMS
+        0.7859 against 0.7850 with fp32 matmuls).
         """
         base = cls(name="fast", steps=20_000, optimizer="adam", learning_rate=1e-3, schedule="cosine",
-                   warmup_steps=500, standardise=True, unit_gain=True, eval_every=2_000, checkpoint_every=2_000)
+                   warmup_steps=500, standardise=True, unit_gain=True, eval_every=2_000, checkpoint_every=2_000,
+                   matmul_dtype="bfloat16")
         return dataclasses.replace(base, **overrides)
 
     @classmethod
     def tiny(cls, **overrides) -> "Recipe":
-        """A CI-sized run: N = 32, 300 steps, everything else like ``fast``."""
+        """A CI-sized run: N = 32, 300 steps, fp32 matmuls (exact golden values), everything else like ``fast``."""
         base = cls.fast(name="tiny", hidden_units=32, steps=300, batch_size=32, warmup_steps=20, chunk=50,
-                        eval_every=100, checkpoint_every=100, exemplar_pool=4096)
+                        eval_every=100, checkpoint_every=100, exemplar_pool=4096, matmul_dtype="float32")
         return dataclasses.replace(base, **overrides)
 
     @classmethod
@@ -116,6 +139,8 @@ class Recipe:
             raise HelijaxError(f"optimizer must be 'momentum' or 'adam', not {self.optimizer!r}")
         if self.schedule not in ("halve", "cosine"):
             raise HelijaxError(f"schedule must be 'halve' or 'cosine', not {self.schedule!r}")
+        if self.matmul_dtype not in MATMUL_DTYPES:
+            raise HelijaxError(f"matmul dtype must be one of {', '.join(MATMUL_DTYPES)}, not {self.matmul_dtype!r}")
         if self.init not in ("exemplar", "gaussian"):
             raise HelijaxError(f"init must be 'exemplar' or 'gaussian', not {self.init!r}")
         for field in ("hidden_units", "steps", "batch_size", "chunk", "eval_every", "checkpoint_every"):
@@ -132,6 +157,8 @@ class Recipe:
 
 
 RECIPES = ("paper", "fast", "tiny")
+MATMUL_DTYPES = ("float32", "bfloat16")
+DRAW_STEPS = 100  # minibatches drawn per jitted call: 2 x 47 MB of bf16 windows at the paper's shapes
 
 
 # ----------------------------------------------------------------------------- data and state
@@ -157,6 +184,7 @@ class TrainState:
     step: jnp.ndarray  # int32 scalar
     heads: dict  # W [H, D, N], B [H, N], w [H, N], b [H]
     opt_state: optax.OptState
+    W_mm: jnp.ndarray | None = None  # W in the recipe's matmul dtype (None: use heads["W"]); derived, not saved
 
 
 def optimizer(recipe: Recipe) -> optax.GradientTransformation:
@@ -172,7 +200,15 @@ def optimizer(recipe: Recipe) -> optax.GradientTransformation:
 
 def init_state(heads, recipe: Recipe) -> TrainState:
     """Step 0 of a run from initial heads."""
-    return TrainState(step=jnp.zeros((), jnp.int32), heads=heads, opt_state=optimizer(recipe).init(heads))
+    state = TrainState(step=jnp.zeros((), jnp.int32), heads=heads, opt_state=optimizer(recipe).init(heads))
+    return with_matmul_copy(state, recipe)
+
+
+def with_matmul_copy(state: TrainState, recipe: Recipe) -> TrainState:
+    """``state`` with ``W_mm`` derived from its fp32 W (None when the matmuls run in fp32)."""
+    if recipe.matmul_dtype == "float32":
+        return state.replace(W_mm=None)
+    return state.replace(W_mm=state.heads["W"].astype(recipe.matmul_dtype))
 
 
 def sample_batch(data: TrainData, key, batch_size: int, num_heads: int = relu.NUM_HEADS):
@@ -190,32 +226,95 @@ def loss_fn(heads, x_HxBxD, r_HxB):
     return jnp.sum(mse_H), mse_H
 
 
-def train_step(state: TrainState, data: TrainData, key, recipe: Recipe, mesh=None):
-    """One SGD step of all six heads on minibatches drawn from ``key``: ``-> (state, {"mse": [H]})``.
+def loss_grads(heads, W_mm, x_HxBxD, xT_HxDxB, r_HxB):
+    """Gradient of :func:`loss_fn` by hand (Eq. 7–8): ``-> (grads like heads, mse [H])``.
+
+    ``x`` and ``xᵀ`` are the same minibatch in both layouts and ``W_mm`` is W in
+    their dtype, so the forward pass ``x W`` and the weight gradient ``xᵀ δ`` are
+    plain batched matmuls with fp32 accumulation. The input gradient is never
+    formed (p is data).
+    """
+    f32 = jnp.float32
+    z_HxBxN = jnp.einsum("hbd,hdn->hbn", x_HxBxD, W_mm, preferred_element_type=f32) + heads["B"][:, None, :]
+    a_HxBxN = jnp.maximum(z_HxBxN, 0.0)
+    err_HxB = jnp.einsum("hbn,hn->hb", a_HxBxN, heads["w"]) + heads["b"][:, None] - r_HxB
+    d_HxB = 2.0 * err_HxB / r_HxB.shape[-1]  # ∂loss/∂η
+    dz_HxBxN = jnp.where(z_HxBxN > 0, d_HxB[..., None] * heads["w"][:, None, :], 0.0)
+    grads = {"W": jnp.einsum("hdb,hbn->hdn", xT_HxDxB, dz_HxBxN.astype(x_HxBxD.dtype), preferred_element_type=f32),
+             "B": jnp.sum(dz_HxBxN, axis=1), "w": jnp.einsum("hbn,hb->hn", a_HxBxN, d_HxB), "b": jnp.sum(d_HxB, axis=-1)}
+    return grads, jnp.mean(err_HxB**2, axis=-1)
+
+
+@struct.dataclass
+class Batches:
+    """Minibatches of consecutive steps, stacked on a leading step axis S (see :func:`draw_batches`)."""
+
+    x: jnp.ndarray  # [S, H, B, D] windows as the network sees them, in the matmul dtype
+    xT: jnp.ndarray  # [S, H, D, B] the same, transposed in memory
+    r: jnp.ndarray  # [S, H, B] fp32 residual targets
+
+
+@functools.partial(jax.jit, static_argnames=("batch_size", "length", "dtype"))
+def draw_batches(data: TrainData, run_key, first_step, batch_size: int, length: int, dtype: str) -> Batches:
+    """The minibatches of steps ``first_step … first_step + length − 1``; step s draws from ``fold_in(run_key, s)``.
+
+    A separate jitted call, so that ``xT`` reaches the step as a real array rather
+    than as a transpose XLA would fold into the weight-gradient matmul.
+    """
+    keys = jax.vmap(lambda s: jax.random.fold_in(run_key, s))(first_step + jnp.arange(length))
+    x, r = jax.vmap(lambda k: sample_batch(data, k, batch_size))(keys)
+    x = x.astype(dtype)
+    return Batches(x=x, xT=jnp.swapaxes(x, 2, 3), r=r)
+
+
+def apply_step(state: TrainState, x_HxBxD, xT_HxDxB, r_HxB, recipe: Recipe, mesh=None):
+    """One optimiser step of all six heads on one minibatch: ``-> (state, {"mse": [H]})``.
 
     With a ``mesh`` the minibatch is split over its "batch" axis (data parallel);
     XLA inserts the gradient all-reduce, the parameters stay replicated.
     """
-    x_HxBxD, r_HxB = sample_batch(data, key, recipe.batch_size)
     if mesh is not None:
         from helijax import parallel
 
-        x_HxBxD, r_HxB = parallel.shard_batch(mesh, x_HxBxD, r_HxB)
-    grads, mse_H = jax.grad(loss_fn, has_aux=True)(state.heads, x_HxBxD, r_HxB)
+        x_HxBxD, xT_HxDxB, r_HxB = parallel.shard_batch(mesh, x_HxBxD, xT_HxDxB, r_HxB)
+    W_mm = state.heads["W"] if state.W_mm is None else state.W_mm
+    grads, mse_H = loss_grads(state.heads, W_mm, x_HxBxD, xT_HxDxB, r_HxB)
     updates, opt_state = optimizer(recipe).update(grads, state.opt_state, state.heads)
-    heads = optax.apply_updates(state.heads, updates)
-    return TrainState(step=state.step + 1, heads=heads, opt_state=opt_state), {"mse": mse_H}
+    new = TrainState(step=state.step + 1, heads=optax.apply_updates(state.heads, updates), opt_state=opt_state)
+    return with_matmul_copy(new, recipe), {"mse": mse_H}
 
 
-@functools.partial(jax.jit, static_argnames=("recipe", "length", "mesh"))
+def train_step(state: TrainState, data: TrainData, key, recipe: Recipe, mesh=None):
+    """One step on the minibatch drawn from ``key`` (all in one graph; tests use it, training uses :func:`train_chunk`)."""
+    x_HxBxD, r_HxB = sample_batch(data, key, recipe.batch_size)
+    return apply_step(state, x_HxBxD, jnp.swapaxes(x_HxBxD, 1, 2), r_HxB, recipe, mesh)
+
+
+@functools.partial(jax.jit, static_argnames=("recipe", "mesh"))
+def scan_steps(state: TrainState, batches: Batches, recipe: Recipe, mesh=None):
+    """One step per pre-drawn minibatch, in one ``lax.scan`` (no per-step Python)."""
+
+    def body(s, batch):
+        return apply_step(s, batch.x, batch.xT, batch.r, recipe, mesh)
+
+    return jax.lax.scan(body, state, batches)
+
+
 def train_chunk(state: TrainState, data: TrainData, run_key, recipe: Recipe, length: int, mesh=None):
-    """``length`` steps in one ``lax.scan`` (no per-step Python); step s uses ``fold_in(run_key, s)``."""
+    """``length`` steps from ``state.step``: draws of up to ``DRAW_STEPS`` minibatches, each scanned in one call.
 
-    def body(s, _):
-        return train_step(s, data, jax.random.fold_in(run_key, s.step), recipe, mesh)
-
-    state, metrics = jax.lax.scan(body, state, None, length=length)
-    return state, metrics
+    ``-> (state, {"mse": [length, H]})``. Step s trains on the minibatch of
+    ``fold_in(run_key, s)`` whatever the chunking, so a resumed run is bit-identical.
+    """
+    mse = []
+    done = 0
+    while done < length:
+        n = min(DRAW_STEPS, length - done)
+        batches = draw_batches(data, run_key, state.step, recipe.batch_size, n, recipe.matmul_dtype)
+        state, metrics = scan_steps(state, batches, recipe, mesh)
+        mse.append(metrics["mse"])
+        done += n
+    return state, {"mse": jnp.concatenate(mse) if len(mse) > 1 else mse[0]}
 
 
 # ----------------------------------------------------------------------------- preparing a split
@@ -308,8 +407,30 @@ class TrainResult:
     best_heads: dict  # per head, the parameters at its best validation RMS
     best_val_rms: np.ndarray  # [H] their validation RMS (residual units = f units)
     best_step: np.ndarray  # [H] step at which each was reached
-    history: list  # dicts: step, train_rms [H] (minibatch RMS over the last chunk), val_rms [H]; f units
+    # dicts: step, train_rms [H] (minibatch RMS over the last chunk), val_rms [H] (f units),
+    # elapsed_s (wall seconds since this process started the loop, validation included)
+    history: list
     resumed_from: int | None  # the checkpoint step a resumed run started from
+    recipe: Recipe | None = None  # the recipe that ran (matmul_dtype may have fallen back to float32)
+
+
+def runnable_recipe(recipe: Recipe, state: TrainState, data: TrainData, key, mesh=None) -> Recipe:
+    """``recipe``, or with fp32 matmuls (and a warning) where this backend cannot run its bf16 step.
+
+    XLA's CPU backend runs bf16 × bf16 → fp32 matmuls only where a library kernel
+    (YNNPACK on AVX-512-bf16 machines) takes them; elsewhere the step fails at run
+    time. One throw-away step finds out before the run starts.
+    """
+    if recipe.matmul_dtype == "float32":
+        return recipe
+    try:
+        batches = draw_batches(data, key, state.step, recipe.batch_size, 1, recipe.matmul_dtype)
+        jax.block_until_ready(scan_steps(with_matmul_copy(state, recipe), batches, recipe, mesh))
+        return recipe
+    except jax.errors.JaxRuntimeError as err:
+        warnings.warn(f"{jax.devices()[0].device_kind} cannot run the {recipe.matmul_dtype} step "
+                      f"({str(err).splitlines()[0][:120]}); training with float32 matmuls instead", stacklevel=2)
+        return dataclasses.replace(recipe, matmul_dtype="float32")
 
 
 def train(state: TrainState, data: TrainData, val: TrainData | None, key, recipe: Recipe, *,
@@ -327,6 +448,8 @@ def train(state: TrainState, data: TrainData, val: TrainData | None, key, recipe
 
         parallel.check_batch(mesh, recipe.batch_size)
         state, data = parallel.replicate(mesh, state), parallel.replicate(mesh, data)
+    recipe = runnable_recipe(recipe, state, data, key, mesh)
+    state = with_matmul_copy(state, recipe)
     best = {"heads": state.heads, "val": np.full(relu.NUM_HEADS, np.inf), "step": np.zeros(relu.NUM_HEADS, np.int64)}
     history, resumed_from = [], None
     mgr = _checkpoint_manager(ckpt_dir, recipe) if ckpt_dir is not None else None
@@ -335,10 +458,12 @@ def train(state: TrainState, data: TrainData, val: TrainData | None, key, recipe
             raise HelijaxError(f"{ckpt_dir} already holds a checkpoint (step {mgr.latest_step()}); "
                                "pass --resume to continue it or choose another directory")
         state, best, history = _restore(mgr, state, best)
+        state = with_matmul_copy(state, recipe)
         resumed_from = int(state.step)
         if mesh is not None:
             state = parallel.replicate(mesh, state)
     bar = _progress_bar(progress, recipe.steps, int(state.step))
+    started = time.perf_counter()
     try:
         while int(state.step) < recipe.steps:
             length = min(recipe.chunk, recipe.steps - int(state.step))
@@ -346,7 +471,7 @@ def train(state: TrainState, data: TrainData, val: TrainData | None, key, recipe
             _guard(new_state, metrics, state, mgr, best, history)
             state, step = new_state, int(new_state.step)
             train_rms_H = np.sqrt(np.asarray(metrics["mse"]).mean(0)) * np.asarray(data.target_std_H)
-            entry = {"step": step, "train_rms": train_rms_H.tolist()}
+            entry = {"step": step, "train_rms": train_rms_H.tolist(), "elapsed_s": time.perf_counter() - started}
             if val is not None and (step % recipe.eval_every == 0 or step == recipe.steps):
                 entry["val_rms"] = _update_best(best, state.heads, np.asarray(residual_rms(state.heads, val)), step)
             history.append(entry)
@@ -363,7 +488,7 @@ def train(state: TrainState, data: TrainData, val: TrainData | None, key, recipe
     if val is None:
         best = {"heads": state.heads, "val": np.full(relu.NUM_HEADS, np.nan),
                 "step": np.full(relu.NUM_HEADS, int(state.step))}
-    return TrainResult(state, best["heads"], best["val"], best["step"], history, resumed_from)
+    return TrainResult(state, best["heads"], best["val"], best["step"], history, resumed_from, recipe)
 
 
 def _update_best(best, heads, val_rms_H, step):
@@ -503,7 +628,7 @@ def fit(prepared, recipe: Recipe, key, *, ckpt_dir=None, resume=False, progress=
     result = train(state, data, val, key_run, recipe, ckpt_dir=ckpt_dir, resume=resume, progress=progress,
                    mesh=mesh, on_chunk=on_chunk)
     heads = relu.fold_standardisation(result.best_heads, data.mean_D, data.inv_std_D, data.target_std_H)
-    report = FitReport(recipe, np.asarray(result.best_val_rms).tolist(),
+    report = FitReport(result.recipe, np.asarray(result.best_val_rms).tolist(),
                        np.asarray(result.best_step).tolist(), result.history, result.resumed_from)
     return {"base": base, "heads": heads}, report
 

@@ -74,6 +74,88 @@ GOLDEN_MSE = [0.327187716960907, 0.4858250916004181, 0.7784261703491211, 0.44668
 GOLDEN_SUMS = [-0.9641937017440796, -17.241954803466797, 0.005980437621474266, 0.001994460355490446]
 
 
+def _random_problem(key, H=6, B=16, D=45, N=12):
+    k = jax.random.split(key, 6)
+    heads = {"W": jax.random.normal(k[0], (H, D, N)) / np.sqrt(D), "B": jax.random.normal(k[1], (H, N)) * 0.3,
+             "w": jax.random.normal(k[2], (H, N)), "b": jax.random.normal(k[3], (H,))}
+    return heads, jax.random.normal(k[4], (H, B, D)), jax.random.normal(k[5], (H, B))
+
+
+def test_hand_written_gradient_equals_autodiff():
+    heads, x, r = _random_problem(jax.random.PRNGKey(5))
+    want, want_mse = jax.grad(training.loss_fn, has_aux=True)(heads, x, r)
+    got, mse = training.loss_grads(heads, heads["W"], x, jnp.swapaxes(x, 1, 2), r)
+    np.testing.assert_allclose(np.asarray(mse), np.asarray(want_mse), rtol=1e-6)
+    for k in want:
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-4, atol=1e-6, err_msg=k)
+    # bf16 operands (fp32 accumulation): the same gradient to bf16's ~3 significant digits
+    xb = x.astype(jnp.bfloat16)
+    got, mse = training.loss_grads(heads, heads["W"].astype(jnp.bfloat16), xb, jnp.swapaxes(xb, 1, 2), r)
+    for k in want:
+        rel = float(jnp.linalg.norm(got[k] - want[k]) / jnp.linalg.norm(want[k]))
+        assert 0 < rel < 2e-2, (k, rel)  # > 0: the bf16 path really rounds
+
+
+def _toy_data(num_parts=3, length=40, num_lags=4, seed=0):
+    rng = np.random.default_rng(seed)
+    xy = jnp.asarray(rng.standard_normal((num_parts, length, 15)), jnp.float32)
+    index = jnp.asarray([(p, t) for p in range(num_parts) for t in range(num_lags, length)], jnp.int32)
+    residual = jnp.asarray(rng.standard_normal((index.shape[0], 6)), jnp.float32)
+    D = (num_lags + 1) * 15
+    return training.TrainData(xy=xy, index=index, residual=residual, mean_D=jnp.zeros(D), inv_std_D=jnp.ones(D),
+                              target_std_H=jnp.ones(6), num_lags=num_lags)
+
+
+def test_chunked_draws_replay_the_same_steps(monkeypatch):
+    """Pre-drawn blocks of any size give the steps of fold_in(key, step), as one-graph train_step does."""
+    data = _toy_data()
+    recipe = dataclasses.replace(RECIPE, hidden_units=8, batch_size=8, warmup_steps=0)
+    heads = relu.init_exemplar(jax.random.PRNGKey(0), features.flat_window(data.xy, data.index, 4), 8, unit_gain=True)
+    key = jax.random.PRNGKey(3)
+    whole, m_whole = training.train_chunk(training.init_state(heads, recipe), data, key, recipe, 7)
+    monkeypatch.setattr(training, "DRAW_STEPS", 3)
+    blocks, m_blocks = training.train_chunk(training.init_state(heads, recipe), data, key, recipe, 7)
+    assert m_blocks["mse"].shape == (7, 6)
+    np.testing.assert_array_equal(np.asarray(m_blocks["mse"]), np.asarray(m_whole["mse"]))
+    for a, b in zip(jax.tree.leaves(whole.heads), jax.tree.leaves(blocks.heads), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    state = training.init_state(heads, recipe)
+    step = jax.jit(training.train_step, static_argnames=("recipe", "mesh"))
+    for s in range(7):
+        state, m = step(state, data, jax.random.fold_in(key, s), recipe)
+        np.testing.assert_allclose(np.asarray(m["mse"]), np.asarray(m_whole["mse"][s]), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(state.heads["W"]), np.asarray(whole.heads["W"]), rtol=1e-5, atol=1e-6)
+
+
+def test_bf16_matmuls_track_fp32_and_keep_a_fresh_copy_of_W():
+    data = _toy_data(length=60)
+    heads = relu.init_exemplar(jax.random.PRNGKey(0), features.flat_window(data.xy, data.index, 4), 16, unit_gain=True)
+    runs = {}
+    for dtype in ("float32", "bfloat16"):
+        recipe = dataclasses.replace(RECIPE, hidden_units=16, batch_size=8, warmup_steps=0, matmul_dtype=dtype)
+        runs[dtype] = training.train_chunk(training.init_state(heads, recipe), data, jax.random.PRNGKey(1), recipe, 30)
+    (s32, m32), (s16, m16) = runs["float32"], runs["bfloat16"]
+    assert s32.W_mm is None and s16.W_mm.dtype == jnp.bfloat16 and s16.heads["W"].dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(s16.W_mm), np.asarray(s16.heads["W"].astype(jnp.bfloat16)))
+    np.testing.assert_allclose(np.asarray(m16["mse"]), np.asarray(m32["mse"]), rtol=3e-2)
+    assert not np.array_equal(np.asarray(m16["mse"]), np.asarray(m32["mse"]))  # the bf16 path really ran
+
+
+def test_a_backend_without_bf16_matmuls_falls_back_to_fp32(monkeypatch):
+    data = _toy_data()
+    recipe = dataclasses.replace(RECIPE, hidden_units=8, batch_size=8, matmul_dtype="bfloat16")
+    state = training.init_state(relu.init_gaussian(jax.random.PRNGKey(0), 75, 8, 0.1), recipe)
+    assert training.runnable_recipe(recipe, state, data, jax.random.PRNGKey(0)) is recipe  # this CPU runs bf16
+
+    def unsupported(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError("UNIMPLEMENTED: Unsupported element type for DotThunk::Execute")
+
+    monkeypatch.setattr(training, "scan_steps", unsupported)
+    with pytest.warns(UserWarning, match="float32 matmuls instead"):
+        got = training.runnable_recipe(recipe, state, data, jax.random.PRNGKey(0))
+    assert got.matmul_dtype == "float32" and dataclasses.replace(got, matmul_dtype="bfloat16") == recipe
+
+
 def test_tiny_run_trains_and_beats_quadratic_lag(prepared, tmp_path):
     params, report = training.fit(prepared, RECIPE, jax.random.PRNGKey(0), ckpt_dir=tmp_path / "ckpt",
                                   progress=True)
@@ -148,8 +230,10 @@ def test_recipes_hold_the_paper_values_and_reject_bad_ones():
     sched = training.optax.piecewise_constant_schedule(p.learning_rate, {p.decay_step: 0.5})
     assert float(sched(99_999)) == pytest.approx(p.learning_rate) and float(sched(100_000)) == pytest.approx(
         p.learning_rate / 2)
+    assert (p.matmul_dtype, f.matmul_dtype, training.Recipe.tiny().matmul_dtype) == ("bfloat16", "bfloat16",
+                                                                                      "float32")
     for bad in (dict(optimizer="rmsprop"), dict(init="zeros"), dict(steps=0), dict(learning_rate=-1.0),
-                dict(eval_every=75)):
+                dict(eval_every=75), dict(matmul_dtype="float16")):
         with pytest.raises(HelijaxError):
             dataclasses.replace(p, **bad).validate()
     with pytest.raises(HelijaxError, match="unknown recipe"):

@@ -268,6 +268,9 @@ def _add_arguments(group) -> None:
                        help="relu-net: SGD steps (paper 200000, fast 20000); paper halves the rate at half of them")
     group.add_argument("--learning-rate", "--relu-learning-rate", dest="relu_learning_rate", type=float,
                        default=None, help="relu-net: peak learning rate for the mean-squared loss")
+    group.add_argument("--matmul-dtype", "--relu-matmul-dtype", dest="relu_matmul_dtype",
+                       choices=("float32", "bfloat16"), default=None,
+                       help="relu-net: operand type of the step's two big matmuls (paper/fast: bfloat16)")
     group.add_argument("--checkpoint-every", "--relu-checkpoint-every", dest="relu_checkpoint_every", type=int,
                        default=None, help="relu-net: steps between orbax checkpoints in OUT/checkpoints")
     group.add_argument("--resume", "--relu-resume", dest="relu_resume", action="store_true",
@@ -277,7 +280,7 @@ def _add_arguments(group) -> None:
 def _config_from_args(args):
     from helijax import training
 
-    overrides = {k: getattr(args, f"relu_{k}") for k in ("hidden_units", "init", "steps", "learning_rate")
+    overrides = {k: getattr(args, f"relu_{k}") for k in ("hidden_units", "init", "steps", "learning_rate", "matmul_dtype")
                  if getattr(args, f"relu_{k}", None) is not None}
     recipe = training.Recipe.named(getattr(args, "relu_recipe", None) or "fast")
     if "steps" in overrides:
