@@ -240,8 +240,9 @@ def loss_grads(heads, W_mm, x_HxBxD, xT_HxDxB, r_HxB):
     err_HxB = jnp.einsum("hbn,hn->hb", a_HxBxN, heads["w"]) + heads["b"][:, None] - r_HxB
     d_HxB = 2.0 * err_HxB / r_HxB.shape[-1]  # ∂loss/∂η
     dz_HxBxN = jnp.where(z_HxBxN > 0, d_HxB[..., None] * heads["w"][:, None, :], 0.0)
-    grads = {"W": jnp.einsum("hdb,hbn->hdn", xT_HxDxB, dz_HxBxN.astype(x_HxBxD.dtype), preferred_element_type=f32),
-             "B": jnp.sum(dz_HxBxN, axis=1), "w": jnp.einsum("hbn,hb->hn", a_HxBxN, d_HxB), "b": jnp.sum(d_HxB, axis=-1)}
+    gW = jnp.einsum("hdb,hbn->hdn", xT_HxDxB, dz_HxBxN.astype(x_HxBxD.dtype), preferred_element_type=f32)
+    grads = {"W": gW, "B": jnp.sum(dz_HxBxN, axis=1), "w": jnp.einsum("hbn,hb->hn", a_HxBxN, d_HxB),
+             "b": jnp.sum(d_HxB, axis=-1)}
     return grads, jnp.mean(err_HxB**2, axis=-1)
 
 
@@ -285,7 +286,7 @@ def apply_step(state: TrainState, x_HxBxD, xT_HxDxB, r_HxB, recipe: Recipe, mesh
 
 
 def train_step(state: TrainState, data: TrainData, key, recipe: Recipe, mesh=None):
-    """One step on the minibatch drawn from ``key`` (all in one graph; tests use it, training uses :func:`train_chunk`)."""
+    """One step on the minibatch of ``key``, all in one graph (tests use it; training uses :func:`train_chunk`)."""
     x_HxBxD, r_HxB = sample_batch(data, key, recipe.batch_size)
     return apply_step(state, x_HxBxD, jnp.swapaxes(x_HxBxD, 1, 2), r_HxB, recipe, mesh)
 

@@ -280,8 +280,8 @@ def _add_arguments(group) -> None:
 def _config_from_args(args):
     from helijax import training
 
-    overrides = {k: getattr(args, f"relu_{k}") for k in ("hidden_units", "init", "steps", "learning_rate", "matmul_dtype")
-                 if getattr(args, f"relu_{k}", None) is not None}
+    names = ("hidden_units", "init", "steps", "learning_rate", "matmul_dtype")
+    overrides = {k: getattr(args, f"relu_{k}") for k in names if getattr(args, f"relu_{k}", None) is not None}
     recipe = training.Recipe.named(getattr(args, "relu_recipe", None) or "fast")
     if "steps" in overrides:
         # Keep the schedule's shape: halve at half the run, and check at least at the end.
