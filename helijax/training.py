@@ -369,22 +369,26 @@ def init_heads(data: TrainData, recipe: Recipe, key):
 # ----------------------------------------------------------------------------- validation
 
 
-def residual_rms(heads, data: TrainData, chunk: int = 4096):
-    """RMS error of Eq. 6 per component over every example of ``data``, in f units: ``[H]``."""
+def residual_rms(heads, data: TrainData, chunk: int = 4096, matmul_dtype: str = "float32"):
+    """RMS error of Eq. 6 per component over every example of ``data``, in f units: ``[H]``.
+
+    ``matmul_dtype`` as in :class:`Recipe` (training validates with its own matmul arithmetic).
+    """
     index_E2, residual_Ex6 = np.asarray(data.index), np.asarray(data.residual)
     num = index_E2.shape[0]
+    W_mm = None if matmul_dtype == "float32" else heads["W"].astype(matmul_dtype)
     sq = jnp.zeros((relu.NUM_HEADS,), jnp.float32)
     for s in range(0, num, chunk):
         idx, _ = pad_chunk(index_E2[s : s + chunk], chunk)
         res, _ = pad_chunk(residual_Ex6[s : s + chunk], chunk)
-        sq = sq + _sq_err_chunk(heads, data, idx, res, min(chunk, num - s))
+        sq = sq + _sq_err_chunk(heads, W_mm, data, idx, res, min(chunk, num - s))
     return jnp.sqrt(sq / num) * data.target_std_H
 
 
 @jax.jit
-def _sq_err_chunk(heads, data, index_E2, residual_Ex6, valid):
+def _sq_err_chunk(heads, W_mm, data, index_E2, residual_Ex6, valid):
     p = features.flat_window(data.xy, index_E2, data.num_lags)
-    err_ExH = relu.eta_shared(heads, (p - data.mean_D) * data.inv_std_D) - residual_Ex6
+    err_ExH = relu.eta_shared(heads, (p - data.mean_D) * data.inv_std_D, W_mm) - residual_Ex6
     keep_E = jnp.arange(index_E2.shape[0]) < valid
     return jnp.sum(jnp.where(keep_E[:, None], err_ExH**2, 0.0), axis=0)
 
@@ -474,7 +478,8 @@ def train(state: TrainState, data: TrainData, val: TrainData | None, key, recipe
             train_rms_H = np.sqrt(np.asarray(metrics["mse"]).mean(0)) * np.asarray(data.target_std_H)
             entry = {"step": step, "train_rms": train_rms_H.tolist(), "elapsed_s": time.perf_counter() - started}
             if val is not None and (step % recipe.eval_every == 0 or step == recipe.steps):
-                entry["val_rms"] = _update_best(best, state.heads, np.asarray(residual_rms(state.heads, val)), step)
+                val_rms_H = np.asarray(residual_rms(state.heads, val, matmul_dtype=recipe.matmul_dtype))
+                entry["val_rms"] = _update_best(best, state.heads, val_rms_H, step)
             history.append(entry)
             if mgr is not None and (step % recipe.checkpoint_every == 0 or step == recipe.steps):
                 _save(mgr, state, best, history)

@@ -39,6 +39,10 @@ def test_eta_matches_a_per_head_loop():
     shared = np.asarray(relu.eta_shared(heads, x[0]))
     np.testing.assert_allclose(shared.T, np.asarray(relu.eta(heads, np.broadcast_to(x[0], x.shape))), rtol=1e-5,
                                atol=1e-5)
+    # with a bf16 copy of W (a bf16 run's validation): the same to bf16 precision, but not bit-equal
+    low = np.asarray(relu.eta_shared(heads, x[0], heads["W"].astype(jnp.bfloat16)))
+    scale = np.abs(shared).max()
+    assert 0 < np.abs(low - shared).max() < 2e-2 * scale
 
 
 def test_exemplar_threshold_lies_between_origin_and_exemplar(windows):

@@ -158,21 +158,46 @@ def synthetic_split(num_parts, length, num_lags, seed=0):
                           num_lags=num_lags, parts=None)
 
 
-def library_variant(B, D, N, scan, reps, recipe_name="paper"):
-    """helijax.training.train_chunk on a synthetic data set (gathers windows itself)."""
+def model_shape_matmuls(B, D, N, reps):
+    """GF/s of the step's two matmuls alone (forward ``x W``, weight gradient ``xᵀ δ``), fp32 and bf16 operands."""
+    out = {}
+    key = jax.random.PRNGKey(0)
+    for dtype in ("float32", "bfloat16"):
+        x = jax.random.normal(key, (H, B, D)).astype(dtype)
+        W = jax.random.normal(key, (H, D, N)).astype(dtype)
+        dz = jax.random.normal(key, (H, B, N)).astype(dtype)
+        xT = jnp.asarray(jnp.swapaxes(x, 1, 2))
+        fwd = jax.jit(lambda a, b: jnp.einsum("hbd,hdn->hbn", a, b, preferred_element_type=jnp.float32))
+        bwd = jax.jit(lambda a, b: jnp.einsum("hdb,hbn->hdn", a, b, preferred_element_type=jnp.float32))
+        for name, f, args in (("forward", fwd, (x, W)), ("weight_grad", bwd, (xT, dz))):
+            f(*args).block_until_ready()
+            ts = []
+            for _ in range(reps):
+                t = time.perf_counter()
+                f(*args).block_until_ready()
+                ts.append(time.perf_counter() - t)
+            out[f"{name}_{dtype}_gflop_per_s"] = 2 * H * B * D * N / statistics.median(ts) / 1e9
+    return out
+
+
+def library_variant(B, D, N, scan, reps, recipe_name="paper", matmul_dtype=None):
+    """helijax.training.train_chunk on a synthetic data set (draws its own minibatches), as ``helijax fit`` runs it."""
     from helijax import training
     from helijax.models import relu
 
     num_lags = D // 15 - 1
     split = synthetic_split(40, 400, num_lags)
     recipe = training.Recipe.named(recipe_name, hidden_units=N, batch_size=B, chunk=scan)
+    if matmul_dtype is not None:
+        recipe = training.dataclasses.replace(recipe, matmul_dtype=matmul_dtype)
     D_ = (num_lags + 1) * 15
     data = training.TrainData(xy=split.xy, index=jnp.asarray(split.index), residual=jnp.asarray(
         np.asarray(split.f)[split.index[:, 0], split.index[:, 1]]), mean_D=jnp.zeros(D_), inv_std_D=jnp.ones(D_),
         target_std_H=jnp.ones(6), num_lags=num_lags)
     state = training.init_state(relu.init_gaussian(jax.random.PRNGKey(0), D_, N, 0.01), recipe)
     run = lambda s, k: training.train_chunk(s, data, k, recipe, scan)[0]  # noqa: E731
-    return _row(f"library_{recipe_name}", _time_calls(run, state, scan, reps), B, D, N, scan=scan)
+    name = f"library_{recipe_name}" + ("" if matmul_dtype is None else f"_{matmul_dtype}")
+    return _row(name, _time_calls(run, state, scan, reps), B, D, N, scan=scan, matmul_dtype=recipe.matmul_dtype)
 
 
 def paper_fit_memory(N, steps, num_parts=318 + 152, length=951):
@@ -198,12 +223,16 @@ def paper_fit_memory(N, steps, num_parts=318 + 152, length=951):
                                    np.ones(390, np.float32))
     t_prep = time.perf_counter() - t
     heads = relu.init_gaussian(jax.random.PRNGKey(0), 390, N, 0.01)
-    training.residual_rms(heads, val).block_until_ready()
-    t = time.perf_counter()
-    training.residual_rms(heads, val).block_until_ready()
+    val_s = {}
+    for dtype in ("float32", recipe.matmul_dtype):
+        training.residual_rms(heads, val, matmul_dtype=dtype).block_until_ready()
+        t = time.perf_counter()
+        training.residual_rms(heads, val, matmul_dtype=dtype).block_until_ready()
+        val_s[dtype] = time.perf_counter() - t
     return {"train_examples": prepared.splits["train"].num_examples,
             "val_examples": prepared.splits["val"].num_examples, "fit_steps": steps, "fit_wall_s": wall,
-            "val_eval_s": time.perf_counter() - t, "base_and_residual_prep_s": t_prep,
+            "val_eval_s": val_s[recipe.matmul_dtype], "val_eval_float32_s": val_s["float32"],
+            "base_and_residual_prep_s": t_prep,
             "max_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
 
 
@@ -220,9 +249,10 @@ def run(quick: bool) -> dict:
     E = 20_000
     X_ExD = jax.random.normal(jax.random.PRNGKey(2), (E, D))
     R_ExH = jax.random.normal(jax.random.PRNGKey(3), (E, H))
-    rows = [library_variant(B, D, N, scan, reps)]
+    rows = [library_variant(B, D, N, scan, reps), library_variant(B, D, N, scan, reps, "paper", "float32")]
     if not quick:
-        rows.append(library_variant(B, D, N, scan, reps, "fast"))
+        rows += [library_variant(B, D, N, scan, reps, "fast"), library_variant(B, D, N, scan, reps, "fast", "float32")]
+        out["model_shape_matmuls"] = model_shape_matmuls(B, D, N, 20)
     specs = [("vmap_HDN", {}), ("layout_HND", {"layout": "HND"})]
     if not quick:
         specs += [("bf16_momentum", {"acc_dtype": jnp.bfloat16}), ("shared_batch", {"shared": True}),
