@@ -19,9 +19,9 @@ to the jitted ``lax.scan`` in both layouts, ``x [H, B, D]`` and ``xᵀ [H, D, B]
 the forward pass and the weight gradient are each one canonical batched matmul
 (XLA folds an in-graph transpose into the dot and then picks a slow kernel); the
 gradient is written out by hand for the same reason. With ``matmul_dtype =
-"bfloat16"`` both matmuls take bf16 operands with fp32 accumulation, against a
-bf16 copy of W refreshed after every update; parameters, optimiser state and the
-loss stay fp32.
+"bfloat16"`` both matmuls take bf16 operands with fp32 accumulation (W is cast
+from its fp32 master at the start of each step, which measured faster than
+carrying a bf16 copy); parameters, optimiser state and the loss stay fp32.
 
 Axis legend: H heads (6), B minibatch, E examples, D window width, N hidden units.
 """
@@ -184,7 +184,6 @@ class TrainState:
     step: jnp.ndarray  # int32 scalar
     heads: dict  # W [H, D, N], B [H, N], w [H, N], b [H]
     opt_state: optax.OptState
-    W_mm: jnp.ndarray | None = None  # W in the recipe's matmul dtype (None: use heads["W"]); derived, not saved
 
 
 def optimizer(recipe: Recipe) -> optax.GradientTransformation:
@@ -200,15 +199,7 @@ def optimizer(recipe: Recipe) -> optax.GradientTransformation:
 
 def init_state(heads, recipe: Recipe) -> TrainState:
     """Step 0 of a run from initial heads."""
-    state = TrainState(step=jnp.zeros((), jnp.int32), heads=heads, opt_state=optimizer(recipe).init(heads))
-    return with_matmul_copy(state, recipe)
-
-
-def with_matmul_copy(state: TrainState, recipe: Recipe) -> TrainState:
-    """``state`` with ``W_mm`` derived from its fp32 W (None when the matmuls run in fp32)."""
-    if recipe.matmul_dtype == "float32":
-        return state.replace(W_mm=None)
-    return state.replace(W_mm=state.heads["W"].astype(recipe.matmul_dtype))
+    return TrainState(step=jnp.zeros((), jnp.int32), heads=heads, opt_state=optimizer(recipe).init(heads))
 
 
 def sample_batch(data: TrainData, key, batch_size: int, num_heads: int = relu.NUM_HEADS):
@@ -278,11 +269,11 @@ def apply_step(state: TrainState, x_HxBxD, xT_HxDxB, r_HxB, recipe: Recipe, mesh
         from helijax import parallel
 
         x_HxBxD, xT_HxDxB, r_HxB = parallel.shard_batch(mesh, x_HxBxD, xT_HxDxB, r_HxB)
-    W_mm = state.heads["W"] if state.W_mm is None else state.W_mm
+    W_mm = state.heads["W"].astype(recipe.matmul_dtype)
     grads, mse_H = loss_grads(state.heads, W_mm, x_HxBxD, xT_HxDxB, r_HxB)
     updates, opt_state = optimizer(recipe).update(grads, state.opt_state, state.heads)
     new = TrainState(step=state.step + 1, heads=optax.apply_updates(state.heads, updates), opt_state=opt_state)
-    return with_matmul_copy(new, recipe), {"mse": mse_H}
+    return new, {"mse": mse_H}
 
 
 def train_step(state: TrainState, data: TrainData, key, recipe: Recipe, mesh=None):
@@ -430,7 +421,7 @@ def runnable_recipe(recipe: Recipe, state: TrainState, data: TrainData, key, mes
         return recipe
     try:
         batches = draw_batches(data, key, state.step, recipe.batch_size, 1, recipe.matmul_dtype)
-        jax.block_until_ready(scan_steps(with_matmul_copy(state, recipe), batches, recipe, mesh))
+        jax.block_until_ready(scan_steps(state, batches, recipe, mesh))
         return recipe
     except jax.errors.JaxRuntimeError as err:
         warnings.warn(f"{jax.devices()[0].device_kind} cannot run the {recipe.matmul_dtype} step "
@@ -454,7 +445,6 @@ def train(state: TrainState, data: TrainData, val: TrainData | None, key, recipe
         parallel.check_batch(mesh, recipe.batch_size)
         state, data = parallel.replicate(mesh, state), parallel.replicate(mesh, data)
     recipe = runnable_recipe(recipe, state, data, key, mesh)
-    state = with_matmul_copy(state, recipe)
     best = {"heads": state.heads, "val": np.full(relu.NUM_HEADS, np.inf), "step": np.zeros(relu.NUM_HEADS, np.int64)}
     history, resumed_from = [], None
     mgr = _checkpoint_manager(ckpt_dir, recipe) if ckpt_dir is not None else None
@@ -463,7 +453,6 @@ def train(state: TrainState, data: TrainData, val: TrainData | None, key, recipe
             raise HelijaxError(f"{ckpt_dir} already holds a checkpoint (step {mgr.latest_step()}); "
                                "pass --resume to continue it or choose another directory")
         state, best, history = _restore(mgr, state, best)
-        state = with_matmul_copy(state, recipe)
         resumed_from = int(state.step)
         if mesh is not None:
             state = parallel.replicate(mesh, state)

@@ -127,7 +127,7 @@ def test_chunked_draws_replay_the_same_steps(monkeypatch):
     np.testing.assert_allclose(np.asarray(state.heads["W"]), np.asarray(whole.heads["W"]), rtol=1e-5, atol=1e-6)
 
 
-def test_bf16_matmuls_track_fp32_and_keep_a_fresh_copy_of_W():
+def test_bf16_matmuls_track_fp32_and_keep_fp32_parameters():
     data = _toy_data(length=60)
     heads = relu.init_exemplar(jax.random.PRNGKey(0), features.flat_window(data.xy, data.index, 4), 16, unit_gain=True)
     runs = {}
@@ -135,8 +135,7 @@ def test_bf16_matmuls_track_fp32_and_keep_a_fresh_copy_of_W():
         recipe = dataclasses.replace(RECIPE, hidden_units=16, batch_size=8, warmup_steps=0, matmul_dtype=dtype)
         runs[dtype] = training.train_chunk(training.init_state(heads, recipe), data, jax.random.PRNGKey(1), recipe, 30)
     (s32, m32), (s16, m16) = runs["float32"], runs["bfloat16"]
-    assert s32.W_mm is None and s16.W_mm.dtype == jnp.bfloat16 and s16.heads["W"].dtype == jnp.float32
-    np.testing.assert_array_equal(np.asarray(s16.W_mm), np.asarray(s16.heads["W"].astype(jnp.bfloat16)))
+    assert all(a.dtype in (jnp.float32, jnp.int32) for a in jax.tree.leaves((s16.heads, s16.opt_state)))  # fp32 master
     np.testing.assert_allclose(np.asarray(m16["mse"]), np.asarray(m32["mse"]), rtol=3e-2)
     assert not np.array_equal(np.asarray(m16["mse"]), np.asarray(m32["mse"]))  # the bf16 path really ran
 

@@ -7,32 +7,31 @@ gradient is never formed (p is data). FLOP/s = that work / measured step time;
 "% of roofline" divides by a jitted fp32 2048³ matmul measured in the same run.
 
 Variants (each a full step: batch draw, forward, backward, optimiser update):
-  library            helijax.training.train_chunk: windows gathered from [P, T, 15] per step,
-                     SGD momentum, lax.scan of ``scan`` steps (the production path)
-  vmap_HDN           the same maths on pre-drawn windows, heads stacked W [H, D, N] (what vmap lowers to)
+  library_paper      helijax.training.train_chunk as ``helijax fit --recipe paper`` runs it (the
+                     production path): minibatches of 100 steps drawn by one jitted call in both
+                     layouts x [H,B,D] and xT [H,D,B], hand-written gradient, bf16 matmul operands
+                     with fp32 accumulation, SGD momentum, lax.scan; "% of roofline paired" divides
+                     each timed call by a roofline sample taken just before it
+  library_paper_float32  the same with fp32 matmuls
+  library_fast(_float32) the same with the fast recipe's Adam
+  vmap_HDN           the previous production step: in-graph batch gather, jax.grad, optax; heads
+                     stacked W [H, D, N] (what vmap lowers to)
   layout_HND         W stored [H, N, D]
   layout_DHN         W stored [D, H, N]
   shared_batch       one minibatch for all six heads (statistically the same per head; different matmuls)
-  bf16_matmul        bf16 operands, fp32 accumulation
+  bf16_matmul        bf16 operands, fp32 accumulation, on the vmap_HDN graph (XLA upcasts the
+                     transposed weight-gradient dot back to fp32 here; the library avoids that)
   bf16_momentum      fp32 matmuls, momentum buffer in bf16 (less memory traffic in the update)
-  adam               the fast recipe's optimiser
+  adam               the fast recipe's optimiser on the vmap_HDN graph
   scan_1             ``scan = 1``: one step per jitted call, with and without buffer donation
+model_shape_matmuls gives the two matmuls alone at these shapes: the step's ceiling.
 
 Whole-schedule wall times are extrapolated from measured steps/s (stated as such).
 Peak memory is the process's max RSS after a short ``paper``-recipe fit on a
 paper-size synthetic data set (318 train parts × 951 samples ≈ 294 k examples).
 Device-agnostic: runs on whatever ``jax.devices()[0]`` is.
 
-Recorded 2026-12-14 02:15 UTC by `make bench` on the 2-core CPU with no other job running
-(roofline 206 GF/s before, 269 after the run), ms/step medians: library (gather + SGD momentum,
-scan 100) 22.1 (40 % of roofline), library with Adam (fast recipe) 21.2; vmap_HDN on pre-drawn
-windows 17.5 (50 %; so the per-step window gather costs ~20 %); layout_HND 19.7; layout_DHN 27.5;
-shared batch 42.8; bf16 momentum 20.9; bf16 matmul 22.8; adam 27.8; one step per call 26.8
-donated, 24.9 not. Paper schedule (200 000 steps) extrapolated: 74 min (82 with validation);
-fast recipe (20 000 steps): 7 min (11 with validation). Peak RSS of a paper-recipe fit on
-294 k training windows: 2.08 GB. machine-facts.md measures a bare jitted matmul at these
-shapes (100×390 @ 390×2500) at ~156 GF/s, i.e. ~60 % of the large-matmul roofline: the 80 %
-target needs a different lowering of the six heads, not tuning of this one.
+RECORDED
 """
 
 from __future__ import annotations
@@ -105,16 +104,20 @@ def _init(layout, D, N):
     return {"W": W, "B": jnp.zeros((H, N)), "w": jnp.full((H, N), 0.01), "b": jnp.zeros(H)}
 
 
-def _time_calls(run, carry, steps_per_call, reps):
+def _time_calls(run, carry, steps_per_call, reps, roof=None):
+    """Seconds per step of each of ``reps`` calls; with ``roof`` (a no-argument GF/s probe) also a roofline
+    sample taken just before each call, so that ratios pair measurements seconds apart."""
     carry = run(carry, jax.random.PRNGKey(0))  # compile + warm
     jax.block_until_ready(carry)
-    ts = []
+    ts, roofs = [], []
     for i in range(reps):
+        if roof is not None:
+            roofs.append(roof())
         t = time.perf_counter()
         carry = run(carry, jax.random.PRNGKey(i + 1))
         jax.block_until_ready(carry)
         ts.append((time.perf_counter() - t) / steps_per_call)
-    return ts
+    return (ts, roofs) if roof is not None else ts
 
 
 def _scan_runner(step, scan, donate=True):
@@ -197,7 +200,11 @@ def library_variant(B, D, N, scan, reps, recipe_name="paper", matmul_dtype=None)
     state = training.init_state(relu.init_gaussian(jax.random.PRNGKey(0), D_, N, 0.01), recipe)
     run = lambda s, k: training.train_chunk(s, data, k, recipe, scan)[0]  # noqa: E731
     name = f"library_{recipe_name}" + ("" if matmul_dtype is None else f"_{matmul_dtype}")
-    return _row(name, _time_calls(run, state, scan, reps), B, D, N, scan=scan, matmul_dtype=recipe.matmul_dtype)
+    ts, roofs = _time_calls(run, state, scan, reps, roof=lambda: roofline(2048, 3))
+    ratios = [_flop_per_step(B, D, N) / t / 1e9 / r for t, r in zip(ts, roofs, strict=True)]
+    return _row(name, ts, B, D, N, scan=scan, matmul_dtype=recipe.matmul_dtype,
+                pct_of_roofline_paired=100.0 * statistics.median(ratios),
+                pct_of_roofline_paired_range=[100.0 * min(ratios), 100.0 * max(ratios)])
 
 
 def paper_fit_memory(N, steps, num_parts=318 + 152, length=951):
@@ -240,7 +247,7 @@ def run(quick: bool) -> dict:
     B, D = 100, 390
     N = 256 if quick else 2500
     scan = 10 if quick else 100
-    reps = 2 if quick else 3
+    reps = 2 if quick else 5
     out = {"device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "B": B, "D": D, "N": N,
            "heads": H, "gflop_per_step": _flop_per_step(B, D, N) / 1e9,
            "note": "medians; the 2-core machine was shared with other jobs while measured -- compare ratios "
