@@ -134,7 +134,7 @@ def test_bf16_matmuls_track_fp32_and_keep_fp32_parameters():
     for dtype in ("float32", "bfloat16"):
         recipe = dataclasses.replace(RECIPE, hidden_units=16, batch_size=8, warmup_steps=0, matmul_dtype=dtype)
         runs[dtype] = training.train_chunk(training.init_state(heads, recipe), data, jax.random.PRNGKey(1), recipe, 30)
-    (s32, m32), (s16, m16) = runs["float32"], runs["bfloat16"]
+    (_, m32), (s16, m16) = runs["float32"], runs["bfloat16"]
     assert all(a.dtype in (jnp.float32, jnp.int32) for a in jax.tree.leaves((s16.heads, s16.opt_state)))  # fp32 master
     np.testing.assert_allclose(np.asarray(m16["mse"]), np.asarray(m32["mse"]), rtol=3e-2)
     assert not np.array_equal(np.asarray(m16["mse"]), np.asarray(m32["mse"]))  # the bf16 path really ran
