@@ -77,7 +77,7 @@ class Recipe:
     max_to_keep: int = 2  # checkpoints kept on disk
     exemplar_pool: int = 65_536  # training windows gathered to draw exemplars from
     # Operand type of the two big matmuls of a step (fp32 accumulation either way):
-    # "bfloat16" (1.7x faster on the AVX-512-bf16 CI CPU) | "float32". A backend that
+    # "bfloat16" (1.5-1.9x faster on the AVX-512-bf16 CI CPU) | "float32". A backend that
     # cannot run bf16 matmuls falls back to float32 with a warning (runnable_recipe).
     matmul_dtype: str = "float32"
 
@@ -100,7 +100,7 @@ class Recipe:
 
         The two big matmuls take bf16 operands (fp32 accumulation, fp32 parameters
         and momentum): on the paper preset, 3 000 steps end at a mean validation RMS
-        of 1.25096 against 1.25093 with fp32 matmuls, and the step is 1.7x faster.
+        of 1.25096 against 1.25093 with fp32 matmuls, and the step is 1.5-1.9x faster.
         """
         return dataclasses.replace(cls(name="paper", matmul_dtype="bfloat16"), **overrides)
 

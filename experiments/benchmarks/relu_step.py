@@ -31,7 +31,20 @@ Peak memory is the process's max RSS after a short ``paper``-recipe fit on a
 paper-size synthetic data set (318 train parts × 951 samples ≈ 294 k examples).
 Device-agnostic: runs on whatever ``jax.devices()[0]`` is.
 
-RECORDED
+Recorded on the 2-core CPU, 2026-12-14 (ms/step medians; % of the fp32 2048³ roofline):
+  make bench 04:10 UTC, quiet machine, roofline 270 GF/s, library still carrying a bf16
+    copy of W: library_paper 11.3 (77 %), library_paper_float32 19.2 (45 %),
+    library_fast 15.1, vmap_HDN (the session-1 production graph) 20.3, bf16_matmul 12.9.
+  alternating runs 04:37 UTC, roofline 255–265, W cast at the top of the step (the
+    final code): library_paper 10.1–10.3 (87–90 %), library_fast 13.1.
+  make bench 05:23 UTC, final code, while the machine slowed (roofline 245 before, 153
+    after): library_paper 12.1, paired 79 % (76–88 %); library_paper_float32 18.8 (53 %);
+    library_fast 15.7; model_shape_matmuls fwd/grad fp32 176/169 GF/s, bf16 615/493.
+  The step at the start of the session: 22.1 (40 %).
+End-to-end ``helijax fit relu-net --recipe paper`` on the paper preset (not part of
+make bench: 40 minutes): 41.4 min (bf16 copy of W) and 42.8 min (final code, machine
+slowed from 98 to 64–74 steps/s mid-run), validation and checkpoints included; max RSS
+2.08 / 1.89 GB. ``--recipe fast``: 5.1 min, max RSS 2.27 GB.
 """
 
 from __future__ import annotations
