@@ -70,14 +70,18 @@ def roofline(n: int, reps: int) -> float:
     """GF/s of a jitted fp32 ``n × n @ n × n`` matmul (median of ``reps``)."""
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n))
     b = jax.random.normal(jax.random.PRNGKey(1), (n, n))
-    f = jax.jit(jnp.matmul)
-    f(a, b).block_until_ready()
+    return 2 * n**3 / _median_call_s(jax.jit(jnp.matmul), (a, b), reps) / 1e9
+
+
+def _median_call_s(f, args, reps: int) -> float:
+    """Median seconds of ``f(*args)`` over ``reps`` calls, after one warm-up (compile) call."""
+    f(*args).block_until_ready()
     ts = []
     for _ in range(reps):
         t = time.perf_counter()
-        f(a, b).block_until_ready()
+        f(*args).block_until_ready()
         ts.append(time.perf_counter() - t)
-    return 2 * n**3 / statistics.median(ts) / 1e9
+    return statistics.median(ts)
 
 
 def _eta(p, x, layout, shared, dtype):
@@ -186,13 +190,7 @@ def model_shape_matmuls(B, D, N, reps):
         fwd = jax.jit(lambda a, b: jnp.einsum("hbd,hdn->hbn", a, b, preferred_element_type=jnp.float32))
         bwd = jax.jit(lambda a, b: jnp.einsum("hdb,hbn->hdn", a, b, preferred_element_type=jnp.float32))
         for name, f, args in (("forward", fwd, (x, W)), ("weight_grad", bwd, (xT, dz))):
-            f(*args).block_until_ready()
-            ts = []
-            for _ in range(reps):
-                t = time.perf_counter()
-                f(*args).block_until_ready()
-                ts.append(time.perf_counter() - t)
-            out[f"{name}_{dtype}_gflop_per_s"] = 2 * H * B * D * N / statistics.median(ts) / 1e9
+            out[f"{name}_{dtype}_gflop_per_s"] = 2 * H * B * D * N / _median_call_s(f, args, reps) / 1e9
     return out
 
 
