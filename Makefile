@@ -33,7 +33,7 @@ setup: ## create .venv and install helijax with its pinned dependencies (-e .[de
 	$(VENV)/bin/pip install -c .ci/constraints.txt -e '.[dev]'
 
 test: ## run the test suite on the CPU (what CI runs)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 --dist loadfile tests
 
 lint: ## ruff over the package, experiments and tests
 	$(VENV)/bin/ruff check helijax experiments tests

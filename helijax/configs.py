@@ -165,9 +165,9 @@ def paper_recipe(**overrides) -> ReluRecipe:
     squared error over the minibatch (Eq. 2); the stable step of SGD with momentum
     on raw windows is set by the output layer's curvature, which with exemplar
     weights grows like N·E|p|⁴. On the simulator's 50 Hz windows the paper's 1e-8
-    sits at about three quarters of the stability edge of SGD with momentum 0.95
-    and blows the validation RMS up; 1e-9 is the largest power of ten that is
-    stable and learns. We use it and keep everything else literal; the NaN and
+    sits close to the stability edge of SGD with momentum 0.95 at N = 2500 (the
+    report's init ablation computes the edge) and blows the validation RMS up;
+    1e-9 is the largest power of ten that is stable and learns. We use it and keep everything else literal; the NaN and
     blow-up guards stop a run on data with larger windows, and ``--learning-rate``
     overrides it. The two big matmuls take bf16 operands (fp32 accumulation, fp32
     parameters and momentum).
@@ -521,7 +521,11 @@ class StudyConfig:
     # momentum), each init at its own largest stable rate and both at the recipe's shared rate.
     init_ablation_hidden_units: int = 1000  # N per head (the paper used 5000)
     init_ablation_steps: int = 2500  # SGD steps of each arm
-    init_ablation_stable_fraction: float = 0.5  # own rate = this × the stability edge 2(1 + μ)/λ_max at init
+    init_ablation_stable_fraction: float = 0.5  # own rate starts at this × the stability edge 2(1 + μ)/λ_max at init
+    # The edge at init is a lower bound on the curvature the run meets (the hidden layer's grows with the
+    # output weights), so an own-rate arm that blows up is retried at this factor of its rate, so many times.
+    init_ablation_backoff: float = 0.25
+    init_ablation_retries: int = 3
     # The no-history ablation: QL with H = 0 + η on x_t, y_t; QL with H + η on x_t, y_t; the full model.
     history_ablation_hidden_units: int = 1000  # N per head of each arm
     history_ablation_steps: int = 2500  # steps of each arm (the study's recipe, base quadratic-lag)
@@ -529,7 +533,7 @@ class StudyConfig:
     fig3_parts: int = 3  # test parts shown in Fig. 3
     fig7_units: int = 12  # hidden units shown in Fig. 7
     fig6_hidden_units: tuple[int, ...] = (10, 100, 500, 1000, PAPER_HIDDEN_UNITS)  # N grid of reproduce's Fig. 6
-    fig6_steps: int | None = 2500  # ReLU steps per Fig. 6 point in reproduce (short: the figure shows the trend)
+    fig6_steps: int | None = 1500  # ReLU steps per Fig. 6 point in reproduce (short: the figure shows the trend)
     sweep_hidden_units: tuple[int, ...] = (10, 50, 100, 250, 500, 1000, PAPER_HIDDEN_UNITS, 5000)  # Fig. 6 grid
     sweep_horizon_s: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0)  # s, H grid of make sweep-horizon
     sweep_steps: int | None = None  # ReLU steps per sweep point (None: the recipe's own)
@@ -539,7 +543,7 @@ class StudyConfig:
     rollout: RolloutConfig = RolloutConfig()  # multi-step evaluation of every model
     depth_sweep: DepthSweep = DepthSweep()  # make sweep-depth
     generality: GeneralitySweep = GeneralitySweep()  # make generality
-    mpc: MpcConfig = MpcConfig()  # the report's MPC table (helijax mpc)
+    mpc: MpcConfig = MpcConfig(seeds=6)  # the report's MPC table (helijax mpc flies 10 per task)
 
     def recipe(self, name: str | None = None, **overrides) -> ReluRecipe:
         """The study's relu-net recipe ``name`` (default its own) with its N and steps, then ``overrides``."""

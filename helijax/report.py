@@ -101,18 +101,22 @@ def init_ablation(ab: dict, paper: dict) -> list[str]:
     """Section V-C as the paper ran it: raw inputs, SGD with momentum, each init at its own stable rate."""
     out = [f"Initialisation (Section V-C) as the paper ran it: raw inputs p_t, the paper recipe (SGD, momentum "
            f"0.95), N = {ab['hidden_units']} per head, {ab['steps']} steps. Each init trains at its own largest "
-           "stable rate (half the heavy-ball stability edge 2(1 + μ)/λ_max, λ_max the output layer's curvature at "
-           f"init) and both at the recipe's shared rate {ab['shared_learning_rate']:.3g}. Activity is measured on the "
+           "stable rate (from half the heavy-ball stability edge 2(1 + μ)/λ_max, λ_max the output layer's curvature "
+           "at init, backing off 4× while the run blows up: the curvature grows with the output weights) and both "
+           f"at the recipe's shared rate {ab['shared_learning_rate']:.3g}. Activity is measured on the "
            f"raw windows the net trains on; the windows sit far from the origin: |mean p|² / tr Cov p = "
            f"{ab['offset_ratio']:.3g}.", "",
-           "| init | rate | learning rate | validation RMS overall | validation RMS fv_z [m/s²] | curvature λ_max at "
-           "init | units always on/off at init | activity range at init |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+           "| init | rate | learning rate (× edge at init) | blew up at | validation RMS overall | validation RMS fv_z "
+           "[m/s²] | curvature λ_max at init | units always on/off at init | activity range at init |",
+           "|---|---|---:|---|---:|---:|---:|---:|---:|"]
     for arm in ab["arms"]:
         a = ab[arm["init"]]
         act = (f"{100 * arm['activity_min']:.1f}–{100 * arm['activity_max']:.1f} %" if "activity_min" in arm
                else "–")
         val = _f(arm["val_rms"], 3) if arm.get("val_rms") is not None else f"diverged ({arm.get('diverged', '')})"
-        out.append(f"| {arm['init']} | {arm['rate']} | {arm['learning_rate']:.3g} | {val} "
+        blown = ", ".join(f"{r:.3g}" for r in arm.get("blown_up_at", [])) or "–"
+        frac = f" ({arm['fraction_of_edge']:.3g})" if "fraction_of_edge" in arm else ""
+        out.append(f"| {arm['init']} | {arm['rate']} | {arm['learning_rate']:.3g}{frac} | {blown} | {val} "
                    f"| {_f(arm['val_rms_fv_z'], 3)} | {a['curvature']:.3g} | {_f(a['useless_units_pct'], 1)} % "
                    f"| {act} |")
     edge = ab["exemplar"]["stability_edge"]
@@ -294,7 +298,9 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
                   f"steers the simulator itself, hidden states and gusts included, on {', '.join(block['tasks'])}; "
                   f"{block['seeds']} flights per task from seed {block['seed']}. Position and attitude RMS are over "
                   "the flights that stayed inside the envelope; 'left' counts the others. The ideal row plans with "
-                  "the simulator's own dynamics and true hidden states (an oracle).", "",
+                  "the simulator's own dynamics and true hidden states (an oracle for the model, not for the "
+                  "optimiser: it shoots gradients through the simulator's non-smooth parts, stall and servo "
+                  "deadband included, with the same iteration budget).", "",
                   *mpc.mpc_table(block), "", f"![MPC]({figs.get('mpc', '')})", ""]
     runs = summary.get("runs", {})
     if runs:

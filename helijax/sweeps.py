@@ -119,11 +119,14 @@ def window_offset_ratio(split) -> float:
 def ablate_init(prepared, config: StudyConfig, key, progress=False) -> dict:
     """Gaussian vs exemplar initialisation as the paper ran it (Section V-C): raw inputs, the paper recipe.
 
-    Each init trains at its own largest stable rate — ``init_ablation_stable_fraction``
-    of the heavy-ball stability edge 2(1 + μ)/λ_max, λ_max the output layer's
-    curvature at init — and both at the recipe's shared rate (the second row pair:
-    one rate favours one init by construction when the curvatures differ by
-    orders of magnitude). Activity is measured on the raw windows the net trains on.
+    Each init trains at its own largest stable rate: it starts at
+    ``init_ablation_stable_fraction`` of the heavy-ball stability edge 2(1 + μ)/λ_max,
+    λ_max the output layer's curvature at init, and backs off by
+    ``init_ablation_backoff`` while the run blows up (the curvature grows as the
+    output weights do). Both inits also train at the recipe's shared rate (the
+    second row pair: one rate favours one init by construction when the curvatures
+    differ by orders of magnitude). Activity is measured on the raw windows the net
+    trains on.
     """
     spec = models.get("relu-net")
     N, steps = config.init_ablation_hidden_units, config.init_ablation_steps
@@ -141,16 +144,31 @@ def ablate_init(prepared, config: StudyConfig, key, progress=False) -> dict:
         out[init] = {"curvature": lam, "stability_edge": edge, "activity": act.tolist(),
                      "useless_units_pct": 100.0 * plots.dead_or_saturated_fraction(act)}
         for rate_name, r in (("own", own), ("shared", recipe)):
-            try:
-                params, _, seconds = fit_relu(prepared, r, jax.random.fold_in(key, 40 + 2 * i + (rate_name == "own")),
-                                              progress)
-                arm = _arm_summary(spec, params, prepared, act, seconds)
-            except TrainingDiverged as e:
-                arm = {"val_rms": None, "val_rms_fv_z": None, "seconds": None, "diverged": str(e).split(":")[0]}
-            out["arms"].append({"init": init, "rate": rate_name, "learning_rate": r.learning_rate, **arm})
-            print(f"  {init} at the {rate_name} rate {r.learning_rate:.3g}: val {arm['val_rms']}", flush=True)
+            retries = config.init_ablation_retries if rate_name == "own" else 0
+            arm = _stable_arm(spec, prepared, r, jax.random.fold_in(key, 40 + 2 * i + (rate_name == "own")), act,
+                              retries, config.init_ablation_backoff, progress)
+            arm["fraction_of_edge"] = arm["learning_rate"] / edge
+            out["arms"].append({"init": init, "rate": rate_name, **arm})
+            print(f"  {init} at the {rate_name} rate {arm['learning_rate']:.3g}: val {arm['val_rms']}", flush=True)
     out["paper_rate_fraction_of_edge"] = 1e-8 / out["exemplar"]["stability_edge"]
     return out
+
+
+def _stable_arm(spec, prepared, recipe, key, act, retries: int, backoff: float, progress) -> dict:
+    """Train one init-ablation arm; on a blow-up retry at ``backoff`` × the rate, up to ``retries`` times."""
+    blown = []
+    while True:
+        try:
+            params, _, seconds = fit_relu(prepared, recipe, key, progress)
+            return {"learning_rate": recipe.learning_rate, "blown_up_at": blown,
+                    **_arm_summary(spec, params, prepared, act, seconds)}
+        except TrainingDiverged as e:
+            blown.append(recipe.learning_rate)
+            if len(blown) > retries:
+                why = str(e).split(": ")[1] if ": " in str(e) else str(e)  # "training blew up", "... diverged"
+                return {"learning_rate": recipe.learning_rate, "blown_up_at": blown, "val_rms": None,
+                        "val_rms_fv_z": None, "seconds": None, "diverged": why}
+            recipe = dataclasses.replace(recipe, learning_rate=recipe.learning_rate * backoff).validate()
 
 
 def history_ablation(parts, prepared, config: StudyConfig, recipe_name, key, progress=False) -> dict:

@@ -253,6 +253,7 @@ def test_best_on_validation_includes_the_untrained_start(small):
     (["fit", "linear-accel", "--ridge", "-1"], "--ridge"),
     (["fit", "relu-deep", "--deep-steps", "0"], "--deep-steps"),
     (["fit", "relu-deep", "--deep-depth", "-1"], "--deep-depth"),
+    (["fit", "relu-deep", "--deep-depth", "0"], "--deep-depth"),
     (["fit", "linear-accel", "--seed", "-1"], "--seed"),
     (["fit", "relu-net", "--hidden-units", "0"], "--hidden-units"),
     (["fit", "relu-net", "--learning-rate", "inf"], "--learning-rate"),
@@ -273,14 +274,6 @@ def test_a_flag_for_another_model_is_an_error(data_dir, tmp_path, capsys):
     err = one_line(["fit", "linear-accel", "--data", str(data_dir), "--out", str(tmp_path / "r"),
                     "--hidden-units", "10"], capsys)
     assert "--hidden-units does not apply to linear-accel" in err and not (tmp_path / "r").exists()
-
-
-def test_deep_depth_zero_is_a_linear_head(data_dir, tmp_path):
-    """L = 0 is inside the domain: a linear head on the standardised window (the depth sweep's first point)."""
-    run = tmp_path / "d0"
-    assert main(["fit", "relu-deep", "--data", str(data_dir), "--out", str(run), "--deep-depth", "0",
-                 "--deep-steps", "20", "--deep-width", "4", "--quiet"]) == 0
-    assert json.loads((run / "model.json").read_text())["description"]["num_layers"] == 1
 
 
 def test_empty_validation_split_warns_and_is_recorded(toy_parts, tmp_path, capsys):

@@ -1,5 +1,6 @@
 """End to end: `helijax reproduce` and the sweep scripts on a tiny data set, really run on the CPU."""
 
+import dataclasses
 import json
 import os
 
@@ -101,3 +102,26 @@ def test_generality_table_on_tiny(tmp_path, toy_dir):
         assert line["relu_not_worse_than_base_on_val"]  # step 0 competes: never worse than its own base
     assert "best helijax beats MLP" in result["table"]
     assert os.path.isfile(os.path.join(tmp_path, "generality-tiny-seed0", "generality.md"))
+
+
+def test_init_ablation_arm_backs_off_until_stable(monkeypatch):
+    """An own-rate arm that blows up is retried at backoff × its rate; one that never settles is reported."""
+    tried = []
+
+    def fake_fit(prepared, recipe, key, progress):
+        tried.append(recipe.learning_rate)
+        if recipe.learning_rate > 2e-3:
+            raise sweeps.TrainingDiverged("relu-net: training blew up: ...", None)
+        return "params", None, 1.0
+
+    monkeypatch.setattr(sweeps, "fit_relu", fake_fit)
+    monkeypatch.setattr(sweeps, "_arm_summary", lambda *a, **k: {"val_rms": 0.5, "val_rms_fv_z": 0.7})
+    recipe = configs.paper_recipe(hidden_units=4)
+    arm = sweeps._stable_arm(None, None, dataclasses.replace(recipe, learning_rate=0.1), None, None,
+                             retries=3, backoff=0.1, progress=False)
+    assert np.allclose(tried, [0.1, 0.01, 0.001]) and arm["val_rms"] == 0.5
+    assert np.allclose(arm["blown_up_at"], [0.1, 0.01]) and np.isclose(arm["learning_rate"], 1e-3)
+    tried.clear()
+    arm = sweeps._stable_arm(None, None, dataclasses.replace(recipe, learning_rate=10.0), None, None,
+                             retries=1, backoff=0.1, progress=False)
+    assert np.allclose(tried, [10.0, 1.0]) and arm["val_rms"] is None and "blew up" in arm["diverged"]

@@ -65,7 +65,8 @@ OPTIONS = {
                                                  "two big matmuls (paper/fast: bfloat16)"), RELU, "matmul_dtype"),
     "--checkpoint-every": ("checkpoint_every", dict(type=positive_int, help="steps between orbax checkpoints "
                                                    "(relu-deep checkpoints every chunk)"), RELU, None),
-    "--deep-depth": ("deep_depth", dict(type=nonnegative_int, help="hidden ReLU layers L"), DEEP, "depth"),
+    "--deep-depth": ("deep_depth", dict(type=positive_int, help="hidden ReLU layers L ≥ 1 (the depth sweep's "
+                                        "L = 0 linear head is not a relu-deep fit)"), DEEP, "depth"),
     "--deep-width": ("deep_width", dict(type=positive_int, help="units per hidden layer"), DEEP, "width"),
     "--deep-heads": ("deep_heads", dict(choices=configs.DEEP_HEADS, help="shared trunk or six heads"), DEEP, "heads"),
     "--deep-training": ("deep_training", dict(choices=configs.DEEP_TRAINING, help="block (QL frozen) or joint"),
