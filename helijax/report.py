@@ -298,9 +298,8 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
                   f"steers the simulator itself, hidden states and gusts included, on {', '.join(block['tasks'])}; "
                   f"{block['seeds']} flights per task from seed {block['seed']}. Position and attitude RMS are over "
                   "the flights that stayed inside the envelope; 'left' counts the others. The ideal row plans with "
-                  "the simulator's own dynamics and true hidden states (an oracle for the model, not for the "
-                  "optimiser: it shoots gradients through the simulator's non-smooth parts, stall and servo "
-                  "deadband included, with the same iteration budget).", "",
+                  "the simulator's own dynamics and true hidden states (an oracle), less the servo deadbands and "
+                  "linkage backlash, whose zero gradient would stall gradient shooting.", "",
                   *mpc.mpc_table(block), "", f"![MPC]({figs.get('mpc', '')})", ""]
     runs = summary.get("runs", {})
     if runs:

@@ -176,9 +176,15 @@ class SimulatorDynamics:
 
 def simulator_dynamics(control_dt: float, substeps: int) -> SimulatorDynamics:
     """The ideal controller's model for plants on :func:`vehicle_params`: vibration off, and each control
-    interval one RK4 stretch of ``substeps`` steps (coarser than the plant's, the same equations)."""
+    interval one RK4 stretch of ``substeps`` steps (coarser than the plant's, the same equations).
+
+    The servo deadbands and linkage backlash are left out of this model (the plant
+    keeps them): inside a band the state does not depend on the sticks, so the
+    gradient that gradient shooting follows is zero there and the plan stalls.
+    """
     vp = VehicleParams()
-    return SimulatorDynamics(vp=vp.replace(vib_force=0.0, vib_force_2rev=0.0, vib_moment=0.0),
+    return SimulatorDynamics(vp=vp.replace(vib_force=0.0, vib_force_2rev=0.0, vib_moment=0.0, servo_deadband=0.0,
+                                           linkage_backlash=0.0, tail_deadband=0.0, tail_backlash=0.0),
                              tm=PlantTiming(control_dt=control_dt, intervals=1, substeps=substeps))
 
 
