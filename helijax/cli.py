@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import warnings
 
 from helijax.errors import HelijaxError
 from helijax.version import __version__
 
+_PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
 # Subcommand modules, in the order ``helijax --help`` lists them.
 COMMANDS = ("simulate", "import_stanford", "import_log", "fit", "evaluate", "rollout", "export", "mpc", "reproduce")
 
@@ -29,6 +32,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """helijax's own warnings as ``helijax: warning: ...``; other libraries' keep Python's format."""
+    if filename.startswith(_PACKAGE_DIR):
+        print(f"helijax: warning: {message}", file=sys.stderr if file is None else file)
+    else:
+        print(warnings.formatwarning(message, category, filename, lineno, line), end="",
+              file=sys.stderr if file is None else file)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -36,7 +48,9 @@ def main(argv=None) -> int:
         parser.print_help()
         return 0
     try:
-        return int(args.run(args) or 0)
+        with warnings.catch_warnings():  # restores the global hook after an in-process call
+            warnings.showwarning = _one_line_warning
+            return int(args.run(args) or 0)
     except HelijaxError as e:
         print(f"helijax {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -96,7 +96,7 @@ def check_target(path, kind: str, *, overwrite: bool = False, flag: str = "--ove
         raise OutputError(f"{path}: exists and is not a directory; refusing to replace it")
     found = kind_of(path)
     if found != kind:
-        what = f"a helijax {found}" if found else "not a helijax output"
+        what = ("helijax flight logs" if found == "logs" else f"a helijax {found}") if found else "not a helijax output"
         raise OutputError(f"{path}: exists and is {what} (no {MARKERS[kind]}); refusing to write a {kind} there")
     if not overwrite:
         raise OutputError(f"{path}: already holds a helijax {kind}; pass {flag} to replace it")

@@ -349,6 +349,8 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
                                            prepared.splits["val"]),
            "base": models.one_step_rms(linear.predict_window, base, prepared.splits["val"])}
     best = max((m for m in metrics if m != "mlp"), key=lambda m: mean_imp[m])
+    # the best helijax model that fits in no more time than the MLP (a user's budget)
+    quick = max((m for m in metrics if m != "mlp" and seconds[m] <= seconds["mlp"]), key=lambda m: mean_imp[m])
     return {"train_parts": prepared.splits["train"].parts.num_parts, "test_rms": {m: e["rms"] for m, e in
                                                                                    metrics.items()},
             "improvement_pct": imp, "mean_improvement_pct": mean_imp, "fit_s": seconds,
@@ -356,19 +358,22 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
             "relu_not_worse_than_base_on_val": bool(np.all(val["relu-net"] <= val["base"] * (1 + 1e-6))),
             "relu_base": base.model, "best": best,
             "best_beats_mlp": bool(mean_imp[best] > mean_imp["mlp"]),
-            "best_fit_s_within_mlp": bool(seconds[best] <= seconds["mlp"])}
+            "best_fit_s_within_mlp": bool(seconds[best] <= seconds["mlp"]), "best_within_mlp_time": quick,
+            "best_within_mlp_time_beats_mlp": bool(mean_imp[quick] > mean_imp["mlp"])}
 
 
 def generality_table(lines: dict) -> list[str]:
     """The robustness table: mean per-component test improvement over Linear Accel, per data set."""
     names = list(GENERALITY_MODELS)[1:]
     out = ["| data set | train parts | " + " | ".join(names) + " | best helijax beats MLP | in no more time | "
-           "ordering LA > LL > QL > ReLU (fv_z) | relu-net ≤ its base (val) |", "|---" * (len(names) + 6) + "|"]
+           "best within the MLP's time beats it | ordering LA > LL > QL > ReLU (fv_z) | relu-net ≤ its base (val) |",
+           "|---" * (len(names) + 7) + "|"]
     for label, r in lines.items():
         cells = [f"{r['mean_improvement_pct'][m]:.1f} % ({r['fit_s'][m]:.0f} s)" for m in names]
         yes = lambda b: "yes" if b else "**no**"  # noqa: E731
         out.append(f"| {label} | {r['train_parts']} | " + " | ".join(cells) + f" | {yes(r['best_beats_mlp'])} "
-                   f"({r['best']}) | {yes(r['best_fit_s_within_mlp'])} | {yes(r['ordering_holds'])} | "
+                   f"({r['best']}) | {yes(r['best_fit_s_within_mlp'])} | {yes(r['best_within_mlp_time_beats_mlp'])} "
+                   f"({r['best_within_mlp_time']}) | {yes(r['ordering_holds'])} | "
                    f"{yes(r['relu_not_worse_than_base_on_val'])} |")
     return out
 

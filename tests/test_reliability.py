@@ -229,6 +229,20 @@ def test_finite_blow_up_stops_with_a_clear_message(data_dir, tmp_path, capsys):
     assert not (tmp_path / "r" / "model.json").exists()
 
 
+def test_a_fit_that_fails_before_its_first_checkpoint_leaves_nothing(data_dir, tmp_path, capsys):
+    """The rerun with a lower rate must not be refused by our own leftover run.json."""
+    out = tmp_path / "r"
+    args = ["fit", "relu-net", "--data", str(data_dir), "--out", str(out), "--recipe", "paper", "--hidden-units", "8",
+            "--steps", "300", "--checkpoint-every", "300", "--learning-rate", "1e6", "--quiet"]
+    err = one_line(args, capsys)
+    assert ("blew up" in err or "diverged" in err) and not out.exists(), err
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    args[5] = str(mine)  # an existing foreign directory is refused before any work, and left as it was
+    assert "refusing" in one_line(args, capsys) and (mine / "notes.txt").read_text() == "keep"
+
+
 def test_best_on_validation_includes_the_untrained_start(small):
     recipe, data, val = small
     lr_too_high = dataclasses.replace(recipe, learning_rate=3.0, warmup_steps=0)
@@ -284,3 +298,13 @@ def test_empty_validation_split_warns_and_is_recorded(toy_parts, tmp_path, capsy
     assert rc == 0 and "warning: the val split is empty" in err
     assert any("val split is empty" in w for w in json.loads((tmp_path / "r" / "model.json").read_text())["fit"][
         "warnings"])
+
+
+def test_helijax_warnings_print_as_one_line_under_the_cli(capsys):
+    from helijax import cli
+
+    inside = os.path.join(cli._PACKAGE_DIR, "training", "checkpoints.py")
+    cli._one_line_warning(UserWarning("newest checkpoint unreadable"), UserWarning, inside, 1)
+    assert capsys.readouterr().err == "helijax: warning: newest checkpoint unreadable\n"
+    cli._one_line_warning(UserWarning("other"), UserWarning, "/elsewhere/lib.py", 7)
+    assert "lib.py:7: UserWarning: other" in capsys.readouterr().err

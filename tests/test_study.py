@@ -100,6 +100,8 @@ def test_generality_table_on_tiny(tmp_path, toy_dir):
         assert set(line["mean_improvement_pct"]) == set(sweeps.GENERALITY_MODELS)
         assert line["mean_improvement_pct"]["linear-accel"] == 0.0
         assert line["relu_not_worse_than_base_on_val"]  # step 0 competes: never worse than its own base
+        quick = line["best_within_mlp_time"]
+        assert quick != "mlp" and line["fit_s"][quick] <= line["fit_s"]["mlp"]
     assert "best helijax beats MLP" in result["table"]
     assert os.path.isfile(os.path.join(tmp_path, "generality-tiny-seed0", "generality.md"))
 

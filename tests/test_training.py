@@ -235,8 +235,10 @@ def test_nan_guard_stops_and_keeps_the_last_finite_state(data, tmp_path):
                    jax.random.PRNGKey(0), checkpoints=Checkpoints(tmp_path / "c", {}, max_to_keep=2, resume=False),
                    progress=False)
     assert all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree.leaves(err.value.state.params))
-    assert int(err.value.state.step) % recipe.chunk == 0
-    assert str(int(err.value.state.step)) in os.listdir(tmp_path / "c")
+    step = int(err.value.state.step)
+    assert step % recipe.chunk == 0
+    # a later finite state is checkpointed; the untrained start (step 0) is not worth one
+    assert (str(step) in os.listdir(tmp_path / "c")) == (step > 0)
 
 
 def test_recipes_hold_the_paper_values_and_reject_bad_ones():

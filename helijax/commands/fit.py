@@ -154,6 +154,13 @@ def _workdir(args) -> tuple[str, str | None]:
     return tmp, tmp
 
 
+def _holds_no_step(workdir: str) -> bool:
+    """True when a run directory this fit created holds nothing but the checkpoint manager's own ``run.json``."""
+    ckpt = os.path.join(workdir, "checkpoints")
+    return set(os.listdir(workdir)) <= {"checkpoints"} and (not os.path.isdir(ckpt) or
+                                                           set(os.listdir(ckpt)) <= {"run.json"})
+
+
 def _warnings(prepared) -> list[str]:
     return [f"the {name} split is empty (no part gives a window of {prepared.horizon_s:g} s)"
             for name in ("val", "test") if prepared.splits[name].num_examples == 0]
@@ -206,8 +213,8 @@ def run(args):
     except BaseException:
         if staged is not None:
             shutil.rmtree(staged, ignore_errors=True)
-        elif created is not None and not os.listdir(created):
-            os.rmdir(created)
+        elif created is not None and _holds_no_step(created):
+            shutil.rmtree(created)  # only our own run.json: nothing to resume, and the user's rerun is not refused
         raise
     print(f"fitted {args.model} on {fit['n_train_examples']} examples -> {args.out}")
     return 0

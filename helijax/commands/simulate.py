@@ -26,7 +26,8 @@ def register(sub):
                    help="dataset: a helijax dataset (default); stanford: one flight directory per part in the "
                         "Stanford layout (smoother.txt, controls.txt), for 'helijax import-stanford'")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output of the same kind at --out")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--quiet", "--no-progress", dest="no_progress", action="store_true",
+                   help="hide the progress bar (--no-progress: the older spelling)")
     p.set_defaults(run=run)
 
 

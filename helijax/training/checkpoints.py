@@ -15,7 +15,9 @@ kill between them can never lose half the history.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import shutil
 import warnings
@@ -28,6 +30,18 @@ from helijax import outputs
 from helijax.errors import HelijaxError
 
 RUN_JSON = "run.json"
+
+
+@contextlib.contextmanager
+def _quiet_absl():
+    """Orbax logs an ERROR of its own for each corrupt step it reads; :meth:`Checkpoints.restore` says it once."""
+    logger = logging.getLogger("absl")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -58,8 +72,9 @@ class Checkpoints:
         self.identity = json.loads(json.dumps(identity))  # as it will read back
         self._ocp = ocp
         options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
-        self.manager = ocp.CheckpointManager(self.directory, options=options)
-        latest = self.manager.latest_step()
+        with _quiet_absl():
+            self.manager = ocp.CheckpointManager(self.directory, options=options)
+            latest = self.manager.latest_step()
         run_json = os.path.join(self.directory, RUN_JSON)
         if latest is not None and not resume:
             raise HelijaxError(f"{self.directory} already holds a checkpoint (step {latest}); pass --resume to "
@@ -98,8 +113,9 @@ class Checkpoints:
         tried, unreadable = [], []
         for step in sorted(self.manager.all_steps(), reverse=True):
             try:
-                got = self.manager.restore(step, args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(abstract), history=ocp.args.JsonRestore()))
+                with _quiet_absl():  # orbax logs its own ERROR for a corrupt step; we report it in one line below
+                    got = self.manager.restore(step, args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(abstract), history=ocp.args.JsonRestore()))
                 tree, history = got["state"], got["history"]
                 if not isinstance(history, list):
                     raise ValueError("history is not a list")

@@ -257,11 +257,12 @@ def _guard(new_state, metrics, last_good, checkpoints, best, history, name: str)
         return
     rows = np.isfinite(loss).reshape(loss.shape[0], -1).all(axis=1)
     first_bad = int(last_good.step) + (int(np.argmax(~rows)) + 1 if not rows.all() else loss.shape[0])
-    if checkpoints is not None:
+    kept = checkpoints is not None and int(last_good.step) > 0  # the untrained start is not worth a checkpoint
+    if kept:
         checkpoints.save(int(last_good.step), _payload(last_good, best), history)
     raise TrainingDiverged(
         f"{name}: training diverged: non-finite loss or parameters by step {first_bad}; kept the last finite "
-        f"state (step {int(last_good.step)}){' in the checkpoint' if checkpoints is not None else ''}. "
+        f"state (step {int(last_good.step)}){' in the checkpoint' if kept else ''}. "
         "Lower the learning rate (--learning-rate) or use --recipe fast.", last_good)
 
 
