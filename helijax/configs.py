@@ -167,8 +167,9 @@ def paper_recipe(**overrides) -> ReluRecipe:
     weights grows like N·E|p|⁴. On the simulator's 50 Hz windows the paper's 1e-8
     sits close to the stability edge of SGD with momentum 0.95 at N = 2500 (the
     report's init ablation computes the edge) and blows the validation RMS up;
-    1e-9 is the largest power of ten that is stable and learns. We use it and keep everything else literal; the NaN and
-    blow-up guards stop a run on data with larger windows, and ``--learning-rate``
+    1e-9 is the largest power of ten that is stable and learns. We use it and
+    keep everything else literal; the NaN and blow-up guards stop a run on data
+    with larger windows, and ``--learning-rate``
     overrides it. The two big matmuls take bf16 operands (fp32 accumulation, fp32
     parameters and momentum).
     """

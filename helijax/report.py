@@ -102,8 +102,9 @@ def init_ablation(ab: dict, paper: dict) -> list[str]:
     out = [f"Initialisation (Section V-C) as the paper ran it: raw inputs p_t, the paper recipe (SGD, momentum "
            f"0.95), N = {ab['hidden_units']} per head, {ab['steps']} steps. Each init trains at its own largest "
            "stable rate (from half the heavy-ball stability edge 2(1 + μ)/λ_max, λ_max the output layer's curvature "
-           "at init, backing off 4× while the run blows up: the curvature grows with the output weights) and both "
-           f"at the recipe's shared rate {ab['shared_learning_rate']:.3g}. Activity is measured on the "
+           f"at init, backing off {1 / ab.get('backoff', 0.25):g}× while the run blows up: the curvature grows with "
+           f"the output weights) and both at the recipe's shared rate {ab['shared_learning_rate']:.3g}. Activity is "
+           "measured on the "
            f"raw windows the net trains on; the windows sit far from the origin: |mean p|² / tr Cov p = "
            f"{ab['offset_ratio']:.3g}.", "",
            "| init | rate | learning rate (× edge at init) | blew up at | validation RMS overall | validation RMS fv_z "
