@@ -522,9 +522,11 @@ class StudyConfig:
     # momentum), each init at its own largest stable rate and both at the recipe's shared rate.
     init_ablation_hidden_units: int = 1000  # N per head (the paper used 5000)
     init_ablation_steps: int = 2500  # SGD steps of each arm
-    init_ablation_stable_fraction: float = 0.5  # own rate starts at this × the stability edge 2(1 + μ)/λ_max at init
-    # The edge at init is a lower bound on the curvature the run meets (the hidden layer's grows with the
-    # output weights), so an own-rate arm that blows up is retried at this factor of its rate, so many times.
+    # The own rate starts at this × the heavy-ball stability edge 2(1 + μ)/λ_max at init. The edge at init is a
+    # lower bound on the curvature the run meets (the hidden layer's grows with the output weights): half the edge
+    # blew up for both inits on the old and the new simulator, an eighth did for gaussian only. So an arm starts at
+    # an eighth and, while it blows up, is retried at ``init_ablation_backoff`` × its rate, so many times.
+    init_ablation_stable_fraction: float = 0.125
     init_ablation_backoff: float = 0.25
     init_ablation_retries: int = 3
     # The no-history ablation: QL with H = 0 + η on x_t, y_t; QL with H + η on x_t, y_t; the full model.
@@ -533,18 +535,20 @@ class StudyConfig:
     extrapolation_lags: int = 6  # samples of ω in the trivial f_ω extrapolation (the reference row)
     fig3_parts: int = 3  # test parts shown in Fig. 3
     fig7_units: int = 12  # hidden units shown in Fig. 7
-    fig6_hidden_units: tuple[int, ...] = (10, 100, 500, 1000, PAPER_HIDDEN_UNITS)  # N grid of reproduce's Fig. 6
-    fig6_steps: int | None = 1500  # ReLU steps per Fig. 6 point in reproduce (short: the figure shows the trend)
+    fig6_hidden_units: tuple[int, ...] = (10, 100, 500, PAPER_HIDDEN_UNITS)  # N grid of reproduce's Fig. 6
+    fig6_steps: int | None = 1000  # ReLU steps per Fig. 6 point in reproduce (short: the figure shows the trend;
+    # make sweep-hidden-units runs the full grid at the recipe's steps)
     sweep_hidden_units: tuple[int, ...] = (10, 50, 100, 250, 500, 1000, PAPER_HIDDEN_UNITS, 5000)  # Fig. 6 grid
     sweep_horizon_s: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0)  # s, H grid of make sweep-horizon
     sweep_steps: int | None = None  # ReLU steps per sweep point (None: the recipe's own)
     deep: DeepConfig = DeepConfig()  # relu-deep of reproduce's beyond-the-paper stage
     mlp: MLPConfig = MLPConfig()  # the generic MLP, the row to beat
-    multistep: MultistepConfig = MultistepConfig()  # its K-step fine-tune
+    multistep: MultistepConfig = MultistepConfig(steps=1000)  # its K-step fine-tune (shortened to keep
+    # make reproduce under 20 min on 2 cores; its validation loss is nearly flat after 1000 steps)
     rollout: RolloutConfig = RolloutConfig()  # multi-step evaluation of every model
     depth_sweep: DepthSweep = DepthSweep()  # make sweep-depth
     generality: GeneralitySweep = GeneralitySweep()  # make generality
-    mpc: MpcConfig = MpcConfig(seeds=6)  # the report's MPC table (helijax mpc flies 10 per task)
+    mpc: MpcConfig = MpcConfig()  # the report's MPC table (helijax mpc)
 
     def recipe(self, name: str | None = None, **overrides) -> ReluRecipe:
         """The study's relu-net recipe ``name`` (default its own) with its N and steps, then ``overrides``."""
