@@ -20,8 +20,15 @@ _PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
 COMMANDS = ("simulate", "import_stanford", "import_log", "fit", "evaluate", "rollout", "export", "mpc", "reproduce")
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse, but a bad argument is one line (like every other helijax error), not the usage block too."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="helijax",
         description="Learn aerobatic helicopter dynamics from flight logs (Punjani & Abbeel, ICRA 2015).",
     )

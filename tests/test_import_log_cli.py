@@ -136,7 +136,8 @@ def test_a_flag_that_is_not_a_number(logs, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         _run("ulog", logs["ulog"][0], tmp_path / "ds", "--ekf-core", "one")
     err = capsys.readouterr().err
-    assert e.value.code == 2 and err.strip().splitlines()[-1].endswith("argument --ekf-core: invalid int value: 'one'")
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert "argument --ekf-core: invalid int value: 'one'" in err
     assert not (tmp_path / "ds").exists()
 
 

@@ -87,6 +87,12 @@ def test_imports_point_down(name):
         assert layer(target) <= layer(name), f"{name}:{line} imports {raw} (layer {layer(target)} > {layer(name)})"
 
 
+def test_argparse_lives_only_in_the_command_line():
+    users = sorted(name for name, path in MODULES.items()
+                   if any(raw.split(".")[0] == "argparse" for _, raw, _, _ in imports(path)))
+    assert users and all(n == "helijax.cli" or n.startswith("helijax.commands") for n in users), users
+
+
 @pytest.mark.parametrize("name", sorted(MODULES))
 def test_function_local_imports_only_defer_heavy_optional_dependencies(name):
     for target, raw, line, local in imports(MODULES[name]):

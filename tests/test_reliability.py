@@ -281,7 +281,7 @@ def test_numeric_flags_reject_values_outside_their_domain(argv, flag, capsys):
         main(argv)
     assert e.value.code == 2
     err = capsys.readouterr().err
-    assert f"argument {flag}" in err, err
+    assert f"argument {flag}" in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_a_flag_for_another_model_is_an_error(data_dir, tmp_path, capsys):

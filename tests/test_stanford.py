@@ -606,10 +606,10 @@ def test_cli_rejects_numbers_outside_their_domain(existing_dataset, argv, match,
 
 def test_cli_rejects_a_flag_that_is_not_a_number(existing_dataset, capsys):
     before = tree_digest(existing_dataset)
-    with pytest.raises(SystemExit) as e:  # argparse's own error: usage, then one line naming the flag
+    with pytest.raises(SystemExit) as e:  # argparse's error, as one line naming the flag
         cli.main(["import-stanford", str(existing_dataset / "src"), "--out", str(existing_dataset / "ds"),
                   "--rate", "fast"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "Traceback" not in err
-    assert err.strip().splitlines()[-1].endswith("error: argument --rate: invalid float value: 'fast'")
+    assert len(err.strip().splitlines()) == 1 and "error: argument --rate: invalid float value: 'fast'" in err
     assert tree_digest(existing_dataset) == before
