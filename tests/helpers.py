@@ -3,6 +3,11 @@
 import hashlib
 import os
 
+import numpy as np
+from scipy import signal
+
+from helijax.data import pipeline
+
 
 def tree_digest(root) -> dict:
     """Path -> sha256 of every file below ``root`` (or of ``root`` itself if it is a file)."""
@@ -15,3 +20,23 @@ def tree_digest(root) -> dict:
             p = os.path.join(dp, f)
             out[os.path.relpath(p, root)] = hashlib.sha256(open(p, "rb").read()).hexdigest()
     return out
+
+
+def filtered_true_f_errors(parts, report, toy, idle_s: float, toy_rate_hz: float = 100.0) -> np.ndarray:
+    """f̃ of imported toy flights minus the toy's true f through the same causal anti-alias filter: ``[M, 6]``.
+
+    Parts name their flight ``<name>_<k>`` (toy part k, logged after ``idle_s`` of idle); the
+    output sample at t is the filter output at raw time t + delay. Samples within the filter's
+    length of a segment's first sample (where the filter is one-sided) are left out.
+    """
+    taps = pipeline.anti_alias_taps(round(toy_rate_hz / parts.rate_hz))
+    delay = parts.meta["anti_alias_delay_s"]
+    filtered = signal.lfilter(taps, 1.0, np.asarray(toy.f_true, np.float64), axis=1)
+    errs = []
+    for p in range(parts.num_parts):
+        k = int(parts.source[p].split("/")[0].rsplit("_", 1)[1])
+        idx = np.round((parts.t[p] + delay - idle_s) * toy_rate_hz).astype(int)
+        seg_start = int(round((report.flights[k].dropped_s["start"] - idle_s) * toy_rate_hz))
+        ok = idx - seg_start >= len(taps) + 1
+        errs.append((parts.f_obs[p] - filtered[k, idx])[ok])
+    return np.concatenate(errs)

@@ -12,10 +12,11 @@ import tomllib
 import numpy as np
 import pytest
 from logwriters import csv_columns, round_trip_errors, toy_flight, write_csv
-from scipy import signal
 
-from helijax.data import csv_log, pipeline
+from helijax.data import csv_log
 from helijax.data.streams import LogConfig, LogFormatError
+
+from helpers import filtered_true_f_errors
 
 IDLE_S = 2.0  # s at rest on the ground before each flight (the auto start rule drops it)
 VARIANTS = {
@@ -59,18 +60,9 @@ def test_round_trip_recovers_v_w_u_and_f(toy_parts, tmp_path, variant):
 def test_round_trip_at_50hz_matches_filtered_true_f(toy_parts, tmp_path):
     cmap = write_flights(toy_parts, tmp_path)
     parts, report = csv_log.import_csv(tmp_path, cmap, rate_hz=50.0, part_s=1.0)
-    taps = pipeline.anti_alias_taps(2)
-    delay = parts.meta["anti_alias_delay_s"]
-    filtered = signal.lfilter(taps, 1.0, np.asarray(toy_parts.f_true, np.float64), axis=1)
-    errs = []
-    for p in range(parts.num_parts):
-        k = int(parts.source[p].split("/")[0].rsplit("_", 1)[1])
-        idx = np.round((parts.t[p] + delay - IDLE_S) * 100.0).astype(int)
-        seg_start = int(round((report.flights[k].dropped_s["start"] - IDLE_S) * 100))
-        ok = idx - seg_start >= len(taps) + 1  # away from the segment's one-sided first sample
-        errs.append((parts.f_obs[p] - filtered[k, idx])[ok])
-    assert sum(len(e) for e in errs) > 300
-    assert np.all(np.sqrt(np.mean(np.concatenate(errs) ** 2, axis=0)) < 0.02)
+    errs = filtered_true_f_errors(parts, report, toy_parts, IDLE_S)
+    assert len(errs) > 300
+    assert np.all(np.sqrt(np.mean(errs**2, axis=0)) < 0.02)
 
 
 def test_report_names_what_was_read(toy_parts, tmp_path):

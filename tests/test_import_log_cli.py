@@ -11,11 +11,7 @@ from logwriters import csv_columns, toy_flight, ulog_data, write_csv, write_data
 from helijax import cli
 from helijax.data import load_dataset
 
-
-def tree_digest(root) -> dict:
-    """Relative path -> bytes of every file below ``root``: equal digests, untouched tree."""
-    return {os.path.relpath(os.path.join(d, f), root): open(os.path.join(d, f), "rb").read()
-            for d, _, files in os.walk(root) for f in files}
+from helpers import tree_digest
 
 
 @pytest.fixture(scope="module")

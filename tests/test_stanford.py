@@ -9,20 +9,15 @@ import re
 
 import numpy as np
 import pytest
-from scipy import signal
 
 from helijax import cli, dynamics
 from helijax.data import load_dataset, pipeline, stanford, stanford_writer, trajectory
 from helijax.data.stanford import ImportConfig, LogFormatError
 
+from helpers import filtered_true_f_errors, tree_digest
+
 IDLE_S = 12.0  # s of ground idle the writer puts before each flight
 T_START = 1000.0  # s, log clock at the first row (Stanford logs do not start at 0)
-
-
-def tree_digest(root) -> dict:
-    """Relative path -> bytes of every file below ``root``: equal digests, untouched tree."""
-    return {os.path.relpath(os.path.join(d, f), root): open(os.path.join(d, f), "rb").read()
-            for d, _, files in os.walk(root) for f in files}
 
 
 # --------------------------------------------------------------------------- round trip on toy flights
@@ -70,20 +65,10 @@ def test_round_trip_gives_the_true_f_at_100hz(toy_parts, imported_100):
 
 def test_round_trip_at_50hz_matches_filtered_true_f(toy_parts, toy_root):
     parts, report = stanford.import_flights(toy_root, rate_hz=50.0, part_s=1.0)
-    taps = pipeline.anti_alias_taps(2)
-    delay = parts.meta["anti_alias_delay_s"]
-    assert delay == pytest.approx(0.08)  # 17 taps at 100 Hz: (17 − 1) / 2 samples
-    filtered = signal.lfilter(taps, 1.0, np.asarray(toy_parts.f_true, np.float64), axis=1)
-    errs = []
-    for p in range(parts.num_parts):
-        flight = int(parts.source[p].split("/")[0].rsplit("_", 1)[1])
-        # the output sample at t (shifted back by the delay) is the filter output at raw time t + delay
-        idx = np.round((parts.t[p] + delay - IDLE_S) * 100.0).astype(int)
-        seg_start = int(round((report.flights[flight].dropped_s["start"] - IDLE_S) * 100))
-        ok = idx - seg_start >= len(taps) + 1  # away from the segment's one-sided first sample
-        errs.append((parts.f_obs[p] - filtered[flight, idx])[ok])
-    assert sum(len(e) for e in errs) > 300  # most samples are compared
-    rms = np.sqrt(np.mean(np.concatenate(errs) ** 2, axis=0))
+    assert parts.meta["anti_alias_delay_s"] == pytest.approx(0.08)  # 17 taps at 100 Hz: (17 − 1) / 2 samples
+    errs = filtered_true_f_errors(parts, report, toy_parts, IDLE_S)
+    assert len(errs) > 300  # most samples are compared
+    rms = np.sqrt(np.mean(errs**2, axis=0))
     assert np.all(rms < 0.02), rms
     assert parts.rate_hz == 50.0 and parts.t.shape[1] == 50
 
