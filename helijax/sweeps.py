@@ -225,16 +225,18 @@ def omega_extrapolation(prepared, lags: int) -> dict:
     if prepared.num_lags + 1 < lags:
         return {"lags": lags, "rms": None}
 
-    def design(split, axis):
-        w = np.asarray(features.window(split.xy, split.index, prepared.num_lags))[:, -lags:, 3 + axis]
-        return np.concatenate([w, np.ones((w.shape[0], 1))], axis=1)
+    def omega_and_target(split):  # the last ``lags`` ω samples [E, lags, 3] and ω̇ [E, 3], built once per split
+        w = np.asarray(features.window(split.xy, split.index, prepared.num_lags))[:, -lags:, 3:6]
+        return w.astype(np.float64), np.asarray(features.at_index(split.f, split.index))[:, 3:6].astype(np.float64)
 
+    def design(w_ExLx3, axis):
+        return np.concatenate([w_ExLx3[:, :, axis], np.ones((w_ExLx3.shape[0], 1))], axis=1)
+
+    (w_tr, y_tr), (w_te, y_te) = omega_and_target(train), omega_and_target(test)
     rms = {}
     for axis, name in enumerate(("fw_x", "fw_y", "fw_z")):
-        y_tr = np.asarray(features.at_index(train.f, train.index))[:, 3 + axis]
-        coef, *_ = np.linalg.lstsq(design(train, axis).astype(np.float64), y_tr.astype(np.float64), rcond=None)
-        y_te = np.asarray(features.at_index(test.f, test.index))[:, 3 + axis]
-        rms[name] = float(np.sqrt(np.mean((design(test, axis) @ coef - y_te) ** 2)))
+        coef, *_ = np.linalg.lstsq(design(w_tr, axis), y_tr[:, axis], rcond=None)
+        rms[name] = float(np.sqrt(np.mean((design(w_te, axis) @ coef - y_te[:, axis]) ** 2)))
     return {"lags": lags, "rms": rms}
 
 
