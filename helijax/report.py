@@ -101,12 +101,11 @@ def init_ablation(ab: dict, paper: dict) -> list[str]:
     """Section V-C as the paper ran it: raw inputs, SGD with momentum, each init at its own stable rate."""
     out = [f"Initialisation (Section V-C) as the paper ran it: raw inputs p_t, the paper recipe (SGD, momentum "
            f"0.95), N = {ab['hidden_units']} per head, {ab['steps']} steps. Each init trains at its own largest "
-           "stable rate (from half the heavy-ball stability edge 2(1 + μ)/λ_max, λ_max the output layer's curvature "
-           f"at init, backing off {1 / ab.get('backoff', 0.25):g}× while the run blows up: the curvature grows with "
-           f"the output weights) and both at the recipe's shared rate {ab['shared_learning_rate']:.3g}. Activity is "
-           "measured on the "
-           f"raw windows the net trains on; the windows sit far from the origin: |mean p|² / tr Cov p = "
-           f"{ab['offset_ratio']:.3g}.", "",
+           f"stable rate (from {ab['start_fraction']:g} × the heavy-ball stability edge 2(1 + μ)/λ_max, λ_max the "
+           f"output layer's curvature at init, backing off {1 / ab['backoff']:g}× while the run blows up: the "
+           "curvature grows with the output weights) and both at the recipe's shared rate "
+           f"{ab['shared_learning_rate']:.3g}. Activity is measured on the raw windows the net trains on; the windows "
+           f"sit far from the origin: |mean p|² / tr Cov p = {ab['offset_ratio']:.3g}.", "",
            "| init | rate | learning rate (× edge at init) | blew up at | validation RMS overall | validation RMS fv_z "
            "[m/s²] | curvature λ_max at init | units always on/off at init | activity range at init |",
            "|---|---|---:|---|---:|---:|---:|---:|---:|"]

@@ -132,8 +132,8 @@ def ablate_init(prepared, config: StudyConfig, key, progress=False) -> dict:
     N, steps = config.init_ablation_hidden_units, config.init_ablation_steps
     shared = configs.with_steps(configs.paper_recipe(hidden_units=N), steps)
     out = {"hidden_units": N, "steps": shared.steps, "recipe": "paper", "shared_learning_rate": shared.learning_rate,
-           "offset_ratio": window_offset_ratio(prepared.splits["train"]), "backoff": config.init_ablation_backoff,
-           "arms": []}
+           "offset_ratio": window_offset_ratio(prepared.splits["train"]),
+           "start_fraction": config.init_ablation_stable_fraction, "backoff": config.init_ablation_backoff, "arms": []}
     _, data, _ = relu_net.prepare_data(prepared, shared)
     for i, init in enumerate(("exemplar", "gaussian")):
         recipe = dataclasses.replace(shared, init=init).validate()
