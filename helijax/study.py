@@ -187,9 +187,8 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
     replaced only with ``overwrite``) and written through a temporary sibling.
     """
     recipe = recipe or config.relu_recipe
-    label = os.path.basename(os.path.normpath(data_dir)) if data_dir else os.path.basename(
-        cache.sim_dir(config.sim_preset, seed, cache_root, config.sim_vehicle)) + (
-        "-imported" if config.sim_via == "stanford" else "")
+    label = os.path.basename(os.path.normpath(data_dir if data_dir else cache.route_dir(
+        config.sim_preset, seed, cache_root, config.sim_vehicle, config.sim_via)))
     run_dir = os.path.abspath(report_dir(config, seed, recipe, label, out_root))
     outputs.check_target(run_dir, "report", overwrite=overwrite)
     fly_mpc = extensions and data_dir is None and config.sim_vehicle == "n9"  # the plant is the n9 simulator

@@ -190,3 +190,6 @@ def test_simulated_flights_through_the_stanford_import_path(tiny, tmp_path, caps
     parts, path = cache.load_or_simulate("tiny", 0, root=str(tmp_path / "cache"), progress=False, via="stanford")
     assert path.endswith("-imported") and parts.num_parts == tiny.num_parts
     assert (tmp_path / "cache" / (path.split("/")[-1].replace("-imported", "-stanford-logs")) / "logs.json").exists()
+    again, path2 = cache.load_or_simulate("tiny", 0, root=str(tmp_path / "cache"), progress=False, via="stanford")
+    assert path2 == path == cache.route_dir("tiny", 0, str(tmp_path / "cache"), via="stanford")
+    np.testing.assert_array_equal(again.f_obs, parts.f_obs)  # the second call reads the imported dataset back

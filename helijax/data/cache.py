@@ -33,6 +33,18 @@ def sim_dir(preset_name: str, seed: int, root: str = DEFAULT_ROOT, vehicle: str 
     return os.path.join(root, f"sim-{tag}-seed{seed}-{data_hash(preset, vehicle)[:10]}")
 
 
+ROUTES = ("parts", "stanford")  # the simulator's own parts; those parts through the Stanford logs and importer
+
+
+def route_dir(preset_name: str, seed: int, root: str = DEFAULT_ROOT, vehicle: str = DEFAULT_VEHICLE,
+              via: str = "parts") -> str:
+    """The dataset directory :func:`load_or_simulate` reads for ``via``: ``sim_dir`` itself, or its ``-imported``."""
+    if via not in ROUTES:
+        raise ValueError(f"unknown data route {via!r}")
+    path = sim_dir(preset_name, seed, root, vehicle)
+    return path if via == "parts" else path + "-imported"
+
+
 def load_or_simulate(preset_name: str, seed: int, data_dir: str | None = None, root: str = DEFAULT_ROOT,
                      progress: bool = True, vehicle: str = DEFAULT_VEHICLE, via: str = "parts") -> tuple[Parts, str]:
     """``data_dir`` if given, else the simulator's preset from the cache (generated and saved once).
@@ -42,6 +54,9 @@ def load_or_simulate(preset_name: str, seed: int, data_dir: str | None = None, r
     """
     if data_dir:
         return load_dataset(data_dir), os.path.abspath(data_dir)
+    target = route_dir(preset_name, seed, root, vehicle, via)
+    if os.path.isfile(os.path.join(target, "dataset.json")):
+        return load_dataset(target), target
     path = sim_dir(preset_name, seed, root, vehicle)
     if os.path.isfile(os.path.join(path, "dataset.json")):
         parts = load_dataset(path)
@@ -50,14 +65,11 @@ def load_or_simulate(preset_name: str, seed: int, data_dir: str | None = None, r
         save_dataset(parts, path)
     if via == "parts":
         return parts, path
-    if via != "stanford":
-        raise ValueError(f"unknown data route {via!r}")
-    logs, imported = path + "-stanford-logs", path + "-imported"
-    if not os.path.isfile(os.path.join(imported, "dataset.json")):
-        if outputs.kind_of(logs) != "logs":
-            write_logs(parts, logs)
-        stanford.import_to_dataset(logs, imported, progress=progress)
-    return load_dataset(imported), imported
+    logs = path + "-stanford-logs"
+    if outputs.kind_of(logs) != "logs":
+        write_logs(parts, logs)
+    stanford.import_to_dataset(logs, target, progress=progress)
+    return load_dataset(target), target
 
 
 def write_logs(parts: Parts, directory: str, overwrite: bool = False) -> str:
