@@ -16,10 +16,11 @@ OUT    ?= reports
 # OVERWRITE=1 replaces an earlier report or sweep result of the same run.
 OVERWRITE ?=
 # make mpc: RUNS, fitted run directories (default: the MPC models of the make reproduce report of this
-# CONFIG/RECIPE/SEED under OUT); TASK, tasks to fly (default: all of the config's).
+# CONFIG/RECIPE/SEED under OUT); TASK, tasks to fly (default: the full set); REPLAN, solves per second (10 | 50).
 REPORT_RUNS = $(firstword $(wildcard $(OUT)/*-$(CONFIG)-$(RECIPE)-seed$(SEED)/runs))
 RUNS ?= $(if $(REPORT_RUNS),$(addprefix $(REPORT_RUNS)/,linear-accel quadratic-lag relu-net relu-deep))
 TASK ?=
+REPLAN ?=
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test lint bench reproduce simulate sweep-hidden-units sweep-horizon ablate-init sweep-depth generality mpc clean
@@ -62,9 +63,9 @@ sweep-depth: ## beyond the paper: relu-deep depth/heads/training and K-step fine
 generality: ## beyond the paper: every model and the generic MLP on each airframe and on 6/25/100 % of the data
 	$(PY) -m experiments.generality --config $(CONFIG) --seed $(SEED) --out $(OUT) $(if $(DATA),--data $(DATA)) $(if $(OVERWRITE),--overwrite)
 
-mpc: ## MPC in the loop: fly the simulator with MPC on fitted runs (RUNS=, TASK=) -> OUT/mpc-<config>-seed<S>/
+mpc: ## MPC in the loop, full aerobatic task set (RUNS=, TASK=, REPLAN=) -> OUT/mpc-<config>-seed<S>/
 	@test -n "$(RUNS)" || { echo "make mpc: no RUNS and no make reproduce report under $(OUT)/ for CONFIG=$(CONFIG); run make reproduce first or pass RUNS=\"run ...\"" >&2; exit 2; }
-	$(VENV)/bin/helijax mpc $(RUNS) --config $(CONFIG) --seed $(SEED) --out $(OUT)/mpc-$(CONFIG)-seed$(SEED) $(if $(TASK),--task $(TASK)) $(if $(OVERWRITE),--overwrite)
+	$(VENV)/bin/helijax mpc $(RUNS) --config $(CONFIG) --seed $(SEED) --out $(OUT)/mpc-$(CONFIG)-seed$(SEED) $(if $(TASK),--task $(TASK)) $(if $(REPLAN),--replan-hz $(REPLAN)) $(if $(OVERWRITE),--overwrite)
 
 clean: ## remove generated data, runs, reports and benchmark results
 	rm -rf data runs reports bench .pytest_cache

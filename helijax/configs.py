@@ -389,17 +389,19 @@ class MpcCost:
     """The controller's stage cost: each term is (error / scale)², so an error of one scale costs 1.
 
     The state scales say what matters equally: 1 m of position, 2 m/s of
-    velocity, 15° of attitude and 2 rad/s of rate. The control terms keep the
-    sticks near trim and their rate near what the pilot's data holds (|u̇| of a
-    few per second), so the plan stays where the models were fitted.
+    velocity, 15° of attitude and 2 rad/s of rate. The control terms are kept
+    weak: an aerobatic reference needs full cyclic for a flip, and an effort term
+    that fights it would make even a perfect model trade tracking for stick (a
+    ceiling that is not one). The stick-rate term keeps the plan smooth where the
+    models were fitted (|u̇| of a few per second in the pilot's data).
     """
 
     position_m: float = 1.0  # m, world position error costing 1
     velocity_m_s: float = 2.0  # m/s, world velocity error costing 1
     attitude_deg: float = 15.0  # deg, attitude error (angle to the reference) costing 1
     rate_rad_s: float = 2.0  # rad/s, body-rate error costing 1
-    effort: float = 0.5  # stick units, |u − u_trim| costing 1
-    stick_rate_per_s: float = 5.0  # 1/s, |u̇| (backward difference at the control rate) costing 1
+    effort: float = 2.0  # stick units, |u − u_trim| costing 1 (weak: see above)
+    stick_rate_per_s: float = 10.0  # 1/s, |u̇| (backward difference at the model rate) costing 1
     terminal_weight: float = 5.0  # × the state terms of the horizon's last step (dimensionless)
 
 
@@ -408,9 +410,11 @@ class MpcSolver:
     """Gradient shooting: projected Adam on the plan, warm-started from the previous solve."""
 
     horizon_s: float = 0.7  # s, prediction horizon (35 steps at the model's 50 Hz)
-    iterations: int = 2  # Adam steps per control step
-    first_iterations: int = 20  # Adam steps of a flight's first solve (cold start at trim sticks)
-    learning_rate: float = 0.015  # stick units, Adam's step size (about the most a stick moves per step)
+    replan_hz: float = 10.0  # Hz, solves per second (50: every control step; 10: every fifth, the plan's
+    # next controls flown in between, as a real-time controller with a slow model would)
+    iterations: int = 10  # Adam steps per solve (10 at 10 Hz costs what 2 at 50 Hz do)
+    first_iterations: int = 30  # Adam steps of a flight's first solve (cold start at trim sticks)
+    learning_rate: float = 0.03  # stick units, Adam's step size
     beta1: float = 0.5  # Adam's first-moment decay (short memory: the optimum moves every control step)
     beta2: float = 0.99  # Adam's second-moment decay
 
@@ -437,40 +441,58 @@ class MpcTask:
 
     name: str  # label in tables and figures
     reference: str  # "hold" (fixed hover point and heading) or a maneuver family (helijax.sim.maneuvers.NAMES)
-    seconds: float = 3.0  # s, flight length (most of a loop, half to one and a half funnel circles)
+    seconds: float = 10.0  # s, flight length (a data part's length: three flips, two funnel circles)
     gust_scale: float = 1.0  # × the simulator's gust σ (0.6 m/s per axis, τ 1.5 s)
     upright: bool = True  # fly the library's inverted variants (30 % of funnels) upright
+    prm_ranges: tuple[tuple[int, float, float], ...] = ()  # (index, lo, hi): the family's uniform prm[index]
+    # drawn in [lo, hi] instead of [0, 1] (the aggressive end of its range)
+
+
+# The paper's aerobatics at full aggressiveness (helijax.sim.maneuvers; uniforms narrowed to the hard end).
+MPC_FLIPS = MpcTask("flips", "flips", prm_ranges=((8, 0.0, 0.5), (9, 0.0, 0.5)))  # a flip every 2.6–3.3 s, 1.8–2.2 s
+MPC_ROLLS = MpcTask("rolls", "rolls", prm_ranges=((8, 0.0, 0.5), (9, 0.0, 0.5), (12, 0.5, 1.0)))  # and 4–8 m/s
+MPC_TICTOCS = MpcTask("tictocs", "tictocs", upright=False,
+                      prm_ranges=((8, 0.5, 1.0), (9, 0.5, 1.0), (10, 0.0, 0.5)))  # ±0.6–0.8 rad at 0.75–1 Hz
+MPC_FUNNEL = MpcTask("funnel", "funnels", prm_ranges=((8, 0.5, 1.0), (9, 0.0, 0.5)))  # 7–9 m/s on R 3–4.5 m
+MPC_LOOP = MpcTask("loop", "loops")  # vertical circles, R 6–8 m at 11–14 m/s
 
 
 @dataclasses.dataclass(frozen=True)
 class MpcConfig:
     """``helijax mpc`` and the report's MPC table: tasks, seeds, controller, plant."""
 
-    tasks: tuple[MpcTask, ...] = (
-        MpcTask("hover", "hold", gust_scale=2.0),  # hold a point in moderate turbulence (1.2 m/s RMS)
-        MpcTask("funnel", "funnels"),  # tail-in circles, R 3–6 m at 5–9 m/s
-        MpcTask("loop", "loops"),  # vertical circles, R 6–8 m at 11–14 m/s
-    )
-    seeds: int = 10  # flights per task (each its own draw of the maneuver, gusts and vibration phases)
+    tasks: tuple[MpcTask, ...] = (MPC_FLIPS, MPC_FUNNEL)  # make reproduce's cut (make mpc: all five; the stage's
+    # cost is mostly compilation, so two tasks of 4 seeds keep it near the ~2 min the old 3 s table took)
+    seeds: int = 4  # flights per task (each its own draw of the maneuver, gusts, vibration and sensor errors)
     models: tuple[str, ...] = ("linear-accel", "quadratic-lag", "relu-net", "relu-deep")  # report rows, in order
     ideal: bool = True  # also fly the ideal controller: the simulator as its own model (oracle hidden states)
     baselines: tuple[str, ...] = ("zero-stick", "trim-stick")  # open-loop rows: u = 0, u = hover-trim sticks
     cost: MpcCost = MpcCost()
     solver: MpcSolver = MpcSolver()
     envelope: MpcEnvelope = MpcEnvelope()
-    plant_rate_hz: float = 100.0  # Hz, simulator intervals per second (gust updates; the data's log rate)
-    plant_substeps: int = 5  # RK4 steps per simulator interval (500 Hz, as the data)
+    warmup_s: float = 3.0  # s, the reference pilot's flight before t = 0 (a data part's warm-up)
+    observe: str = "estimate"  # what every controller sees: "estimate" (the onboard EKF's, as the data's pilot)
+    # or "truth" (the exact state: an ablation, not a deployable controller)
     ideal_substeps: int = 2  # RK4 steps per control interval in the ideal controller's model (100 Hz: a fifth of
     # the plant's cost, still stable and accurate for the fastest lag, the 20 ms tail servo)
+    confidence: float = 0.95  # two-sided level of each cell's interval (Student t over seeds)
+    timing_repeats: int = 10  # solves timed per row for its ms per solve (median, compile excluded)
     relu_matmul_dtype: str = "bfloat16"  # operand type of relu-net's first-layer matmul in the controller's copy
     # (fp32 accumulation, as its training step): 3x faster gradients for the 30 flights flown together; for one
     # vehicle (batch 1) XLA's fp32 matvec is faster (make bench), so a deployed controller would use "float32"
 
     def validate(self) -> "MpcConfig":
-        _positive_ints(self, ("seeds", "plant_substeps", "ideal_substeps"))
+        _positive_ints(self, ("seeds", "ideal_substeps", "timing_repeats"))
         _positive_ints(self.solver, ("iterations", "first_iterations"))
         _positive_finite("MPC horizon", self.solver.horizon_s)
+        _positive_finite("MPC replanning rate", self.solver.replan_hz)
         _positive_finite("MPC learning rate", self.solver.learning_rate)
+        if not (math.isfinite(self.warmup_s) and self.warmup_s >= 0):
+            raise HelijaxError(f"MPC warm-up must be finite and ≥ 0 (got {self.warmup_s})")
+        if not 0.0 < self.confidence < 1.0:
+            raise HelijaxError(f"MPC confidence must lie in (0, 1) (got {self.confidence})")
+        if self.seeds < 2:
+            raise HelijaxError(f"an MPC interval needs at least 2 seeds (got {self.seeds})")
         for task in self.tasks:
             _positive_finite(f"task {task.name} seconds", task.seconds)
             if not (math.isfinite(task.gust_scale) and task.gust_scale >= 0):
@@ -480,6 +502,7 @@ class MpcConfig:
         for name in self.baselines:
             _choice("MPC baseline", name, MPC_BASELINES)
         _choice("MPC relu matmul dtype", self.relu_matmul_dtype, MATMUL_DTYPES)
+        _choice("MPC observation", self.observe, ("estimate", "truth"))
         return self
 
     def task(self, name: str) -> MpcTask:
@@ -493,11 +516,17 @@ class MpcConfig:
 MPC_BASELINES = ("zero-stick", "trim-stick")
 
 
+def full_mpc(config: MpcConfig) -> MpcConfig:
+    """``make mpc``'s full table: every aerobatic task and more seeds than the report's cut."""
+    return dataclasses.replace(config, tasks=(MPC_FLIPS, MPC_ROLLS, MPC_TICTOCS, MPC_FUNNEL, MPC_LOOP), seeds=10)
+
+
 def tiny_mpc() -> MpcConfig:
-    """Seconds-sized MPC for CI: one 1 s hover in gusts, 2 seeds, a 0.3 s horizon; reproduce flies quadratic-lag."""
+    """Seconds-sized MPC for CI: one 1 s hold in gusts, 2 seeds, a 0.3 s horizon; reproduce flies quadratic-lag."""
     return MpcConfig(tasks=(MpcTask("hover", "hold", seconds=1.0, gust_scale=2.0),), seeds=2,
-                     models=("quadratic-lag",), ideal=False,
-                     solver=MpcSolver(horizon_s=0.3, iterations=2, first_iterations=20))
+                     models=("quadratic-lag",), ideal=False, warmup_s=0.5, timing_repeats=3,
+                     solver=MpcSolver(horizon_s=0.3, replan_hz=50.0, iterations=2, first_iterations=20,
+                                      learning_rate=0.015))
 
 
 # ----------------------------------------------------------------------------- the study
@@ -548,7 +577,8 @@ class StudyConfig:
     rollout: RolloutConfig = RolloutConfig()  # multi-step evaluation of every model
     depth_sweep: DepthSweep = DepthSweep()  # make sweep-depth
     generality: GeneralitySweep = GeneralitySweep()  # make generality
-    mpc: MpcConfig = MpcConfig()  # the report's MPC table (helijax mpc)
+    mpc: MpcConfig = MpcConfig()  # the report's MPC table (make reproduce; helijax mpc --cut report)
+    mpc_full: MpcConfig = full_mpc(MpcConfig())  # make mpc's full table (helijax mpc, default --cut full)
 
     def recipe(self, name: str | None = None, **overrides) -> ReluRecipe:
         """The study's relu-net recipe ``name`` (default its own) with its N and steps, then ``overrides``."""
@@ -589,6 +619,7 @@ def tiny() -> StudyConfig:
         generality=GeneralitySweep(lines=(("n9, all", "n9", 1.0), ("n9, half", "n9", 0.5)), relu_steps=100,
                                    deep_steps=100),
         mpc=tiny_mpc(),
+        mpc_full=tiny_mpc(),
     )
 
 

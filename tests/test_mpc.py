@@ -47,6 +47,12 @@ def flown(fitted, tmp_path_factory):
 
 # ----------------------------------------------------------------------------- the plant adapter
 
+REF_SAMPLES, REF_RATE, REF_WARMUP = 66, 50.0, 0.5  # the tiny task's reference shape: one compile for every test
+
+
+def _zero_noise(intervals: int):
+    return jax.tree.map(lambda a: jnp.zeros_like(a[0]), plant.draw_noise(jax.random.PRNGKey(0), 1, intervals))
+
 
 def test_plant_at_trim_with_trim_sticks_stays_at_trim():
     """Calm air, no vibration: the exact hover trim is a fixed point of one second of control intervals."""
@@ -55,63 +61,85 @@ def test_plant_at_trim_with_trim_sticks_stays_at_trim():
     # the simulator's documented hover trim (data_specs/simulator.md)
     np.testing.assert_allclose(np.asarray(u_trim), [0.017, 0.0, 0.0, 0.236], atol=2e-3)
     assert abs(np.degrees(float(roll)) - 9.0) < 0.2
-    tm = plant.timing(50.0, 100.0, 5)
-    fly = jax.jit(lambda p: jax.lax.fori_loop(0, 50, lambda _, x: plant.step(x, u_trim, jnp.zeros((2, 4)), vp, tm), p))
-    s0, s1 = np.asarray(plant.observe(pl)), np.asarray(plant.observe(fly(pl)))
+    tm = plant.timing(50.0)
+    nz = _zero_noise(tm.intervals)
+    fly = jax.jit(lambda p: jax.lax.fori_loop(0, 50, lambda _, x: plant.step(x, u_trim, nz, vp, tm), p))
+    end = fly(pl)
+    s0, s1 = np.asarray(plant.truth(pl)), np.asarray(plant.truth(end))
     r, q, v, w = dynamics.split_state(s1)
     assert np.linalg.norm(r - s0[:3]) < 0.01  # m after 1 s: ṙ = 0 at trim
     assert np.linalg.norm(v) < 0.01 and np.linalg.norm(w) < 0.01  # m/s, rad/s
     assert np.degrees(float(rotations.angle_between(jnp.asarray(q), jnp.asarray(s0[3:7])))) < 0.05
+    # the onboard filter (white noise zero, the turn-on biases drawn and still settling) stays near the truth
+    est = np.asarray(plant.observe(end))
+    assert np.linalg.norm(est[:3] - s1[:3]) < 0.1 and np.linalg.norm(est[7:10] - s1[7:10]) < 0.3
+    assert int(end.n) == 100  # log intervals flown: 50 control steps of two
 
 
-def test_plant_start_is_near_trim_and_gusts_scale_linearly():
+def test_controller_sees_the_filter_estimate_not_the_truth():
+    """In gusts with the sensors' noise, observe() is the EKF's estimate: close to, but not, the true state."""
     vp = plant.vehicle_params()
-    _, u_trim, _ = plant.hover_trim(vp)
-    s0 = dynamics.join_state(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), jnp.zeros(3), jnp.zeros(3))
+    pl, u_trim, _ = plant.hover_trim(vp)
+    pl = plant.start(pl.y, jax.random.PRNGKey(2), vp, gust_scale=1.0)
+    tm = plant.timing(50.0)
+    noise = plant.draw_noise(jax.random.PRNGKey(3), 25, tm.intervals)
+    end = jax.jit(lambda p: jax.lax.scan(lambda x, nz: (plant.step(x, u_trim, nz, vp, tm), None), p, noise)[0])(pl)
+    est, true = np.asarray(plant.observe(end)), np.asarray(plant.truth(end))
+    assert 1e-4 < np.linalg.norm(est[:3] - true[:3]) < 0.2  # m: vision-aided position
+    assert np.degrees(float(rotations.angle_between(jnp.asarray(est[3:7]), jnp.asarray(true[3:7])))) < 2.0
+
+
+def test_plant_start_keeps_its_state_and_gusts_scale_linearly():
+    vp = plant.vehicle_params()
+    pl, _, _ = plant.hover_trim(vp)
     key = jax.random.PRNGKey(3)
-    a = plant.start(s0, vp.mass * dynamics.GRAVITY, key, vp, gust_scale=1.0)
-    b = plant.start(s0, vp.mass * dynamics.GRAVITY, key, vp, gust_scale=2.0)
-    # trim_hidden's closed-form collective is within 0.01 stick of the exact (Newton) trim
-    assert abs(float(a.y.hidden.servo[2]) - float(u_trim[3])) < 0.01
+    a = plant.start(pl.y, key, vp, gust_scale=1.0)
+    b = plant.start(pl.y, key, vp, gust_scale=2.0)
+    np.testing.assert_array_equal(np.asarray(plant.truth(a)), np.asarray(pl.y.s))
     np.testing.assert_allclose(np.asarray(b.wind), 2.0 * np.asarray(a.wind), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(plant.observe(a))[:10], np.asarray(pl.y.s)[:10], atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- references
 
 
-def test_body_rates_of_a_steady_turn_are_its_rate():
-    t = jnp.arange(40) * 0.02
-    axis = jnp.array([0.0, 0.6, 0.8])
-    # q(t) = q0 · exp(1.5 t · axis / 2): a constant body rate of 1.5 rad/s about ``axis``
-    q = rotations.multiply(rotations.from_euler(0.3, -0.2, 1.0)[None], rotations.from_axis_angle(axis, 1.5 * t))
-    np.testing.assert_allclose(np.asarray(tasks.body_rates(q, 0.02))[1:-1], np.tile(1.5 * axis, (38, 1)), atol=2e-3)
+def _tracks(task, seed=0, seeds=2):
+    vp = plant.vehicle_params()
+    return tasks.task_tracks([task], [jax.random.PRNGKey(seed)], seeds, REF_SAMPLES, REF_RATE, REF_WARMUP, vp)
 
 
-def test_hold_reference_is_the_trim_attitude_at_rest():
-    roll = 0.157
-    tr = tasks.task_tracks(configs.MpcTask("h", "hold"), jax.random.split(jax.random.PRNGKey(0), 2), 30, 0.02, roll)
-    assert tr.r.shape == (2, 30, 3) and np.all(np.ptp(np.asarray(tr.r), axis=1) == 0)
-    _, base = tasks._draw(jax.random.split(jax.random.PRNGKey(0), 2)[1])
-    want = rotations.from_euler(roll, 0.0, base[1])
-    assert float(rotations.angle_between(tr.q[1, 5], want)) < 1e-5
-    np.testing.assert_allclose(np.asarray(tr.w), 0.0, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(tasks.start_state(jax.tree.map(lambda a: a[1], tr)))[7:], 0.0, atol=1e-5)
-    assert -45.0 <= float(tr.r[1, 0, 2]) <= -30.0
+def test_hold_reference_is_flown_so_its_parts_agree():
+    """A flown reference is one trajectory: its velocity is its position's derivative, its rates its attitude's,
+    and the flight starts on its first sample (hidden states included)."""
+    tr, y0 = _tracks(configs.MpcTask("h", "hold"))
+    assert tr.r.shape == (2, REF_SAMPLES, 3)
+    dt = 1.0 / REF_RATE
+    r, v, q, w = (np.asarray(a, np.float64) for a in (tr.r, tr.v, tr.q, tr.w))
+    np.testing.assert_allclose((r[:, 2:] - r[:, :-2]) / (2 * dt), v[:, 1:-1], atol=0.05)  # m/s
+    q_dot = (q[:, 2:] - q[:, :-2]) / (2 * dt)
+    w_fd = 2.0 * np.asarray(rotations.multiply(rotations.conjugate(jnp.asarray(q[:, 1:-1])), jnp.asarray(q_dot)))
+    np.testing.assert_allclose(w_fd[..., 1:], w[:, 1:-1], atol=0.05)  # rad/s
+    np.testing.assert_allclose(np.asarray(y0.s[:, :3]), r[:, 0], atol=1e-5)
+    assert np.all((-r[:, 0, 2] >= 30.0) & (-r[:, 0, 2] <= 45.0))  # the generator's start altitudes
+    assert np.linalg.norm(r[:, -1] - r[:, 0], axis=-1).max() < 2.0  # m: a hold, not a maneuver
 
 
-def test_loop_reference_flies_a_vertical_circle():
-    tr = tasks.task_tracks(configs.MpcTask("l", "loops"), jax.random.split(jax.random.PRNGKey(1), 1), 200, 0.02, 0.0)
-    r, v = np.asarray(tr.r[0]), np.asarray(tr.v[0])
-    speed = np.linalg.norm(v[1:-1], axis=-1)
-    assert 11.0 <= speed.min() and speed.max() <= 14.0  # the library's 11-14 m/s loops
-    assert np.ptp(r[:, 2]) > 10.0  # a vertical circle of radius 6-8 m
-    # body rate of a constant-speed loop is V / R about the pitch axis
-    assert np.all(np.abs(np.asarray(tr.w[0])[5:-5, 0]) < 0.05)
+def test_flips_reference_turns_the_body_over():
+    """A flown flip reference: pitch rate of several rad/s and the attitude far from upright at some sample."""
+    task = dataclasses.replace(configs.MPC_FLIPS, prm_ranges=configs.MPC_FLIPS.prm_ranges + ((10, 0.0, 0.0),))
+    tr, _ = _tracks(task, seed=1)
+    w = np.asarray(tr.w[0])
+    # the first flip of the draw starts at t = 0 (offset 0): 1.3 s hold most of a 1.8–2.2 s flip
+    assert np.abs(w[:, 1]).max() > 3.0  # rad/s about the pitch axis
+    tilt = np.degrees([float(rotations.angle_between(tr.q[0, k], tr.q[0, 0])) for k in range(REF_SAMPLES)])
+    assert tilt.max() > 90.0
 
 
 def test_unknown_reference_is_refused():
     with pytest.raises(helijax.errors.HelijaxError, match="unknown reference"):
         tasks.check_task(configs.MpcTask("x", "barrel_roll"))
+    with pytest.raises(helijax.errors.HelijaxError, match="uniform range"):
+        tasks.check_task(configs.MpcTask("x", "flips", prm_ranges=((40, 0.0, 1.0),)))
 
 
 # ----------------------------------------------------------------------------- the controller
@@ -121,12 +149,12 @@ def test_gradient_of_a_20_step_cost_through_the_rollout_is_finite_and_right(fitt
     model = helijax.load_model(fitted["quadratic-lag"])
     dyn = controller.LearnedDynamics(model)
     vp = plant.vehicle_params()
-    _, u_trim, roll = plant.hover_trim(vp)
-    # 200 samples as in the loop test above (one compiled reference), the first 21 used
-    tr = jax.tree.map(lambda a: a[0, :21], tasks.task_tracks(configs.MpcTask("l", "loops"),
-                                                             jax.random.split(jax.random.PRNGKey(1), 1), 200, 0.02,
-                                                             roll))
-    s0 = tasks.start_state(tr)
+    _, u_trim, _ = plant.hover_trim(vp)
+    # a flip reference (the flips test's shape: one compiled reference), the first 21 samples used
+    task = dataclasses.replace(configs.MPC_FLIPS, prm_ranges=configs.MPC_FLIPS.prm_ranges + ((10, 0.0, 0.0),))
+    tracks_, y0 = _tracks(task, seed=1)
+    tr = jax.tree.map(lambda a: a[0, :21], tracks_)
+    s0 = y0.s[0]
     ctx = dyn.init_context(s0, u_trim, None)
     ref = jax.tree.map(lambda a: a[1:], tr)
     u = jnp.tile(u_trim, (20, 1)) + 0.05 * jax.random.normal(jax.random.PRNGKey(4), (20, 4))
@@ -194,11 +222,14 @@ def test_mpc_beats_zero_stick_hover_on_the_tiny_task(flown):
         s = rows[name]["tasks"]["hover"]
         assert s["flights"] == TINY.seeds and s["left_envelope"] == 0, name
         # zero collective drops ~2 m in the second; the controller holds its point to a fraction of that
-        assert s["position_rms_m"] < 0.3 * zero["position_rms_m"], (name, s, zero)
-        assert s["position_rms_m"] < 0.5, (name, s)
+        assert s["position_rms_m"][0] < 0.3 * zero["position_rms_m"][0], (name, s, zero)
+        assert s["position_rms_m"][0] < 0.5, (name, s)
+        assert s["cost"][1] <= s["cost"][0] <= s["cost"][2]  # mean inside its interval
+        assert rows[name]["solve_ms"] > 0
     assert rows["trim-stick"]["tasks"]["hover"]["effort_rms"] == pytest.approx(0.0, abs=1e-6)
+    assert rows["trim-stick"]["solve_ms"] is None
     table = (flown / "mpc.md").read_text()
-    assert "| quadratic-lag |" in table and "hover: pos RMS [m]" in table
+    assert "| quadratic-lag |" in table and "hover: pos RMS [m]" in table and "solve [ms]" in table
     assert os.path.getsize(flown / "mpc.png") > 10_000
     assert body["config"]["seeds"] == TINY.seeds and body["runs"]
 
@@ -213,6 +244,41 @@ def test_mpc_is_deterministic_from_its_seed(fitted):
     np.testing.assert_array_equal(fa["quadratic-lag"].sticks, fb["quadratic-lag"].sticks)
     assert not np.array_equal(fa["quadratic-lag"].states, fc["quadratic-lag"].states)
     assert a["rows"]["quadratic-lag"]["tasks"] == b["rows"]["quadratic-lag"]["tasks"]
+
+
+def test_ideal_controller_is_a_ceiling_on_the_tiny_task(fitted):
+    """The simulator as the controller's model (oracle hidden states) is at least as good as every model on every
+    tracking metric of the tiny task (cost, position and attitude RMS, flights lost)."""
+    models = {n: helijax.load_model(p) for n, p in fitted.items()}
+    block, _ = mpc.evaluate_models(models, dataclasses.replace(TINY, baselines=()), seed=0, ideal=True)
+    ideal = block["rows"][mpc.IDEAL]["tasks"]["hover"]
+    for name in models:
+        s = block["rows"][name]["tasks"]["hover"]
+        for metric in ("cost", "position_rms_m", "attitude_rms_deg"):
+            assert ideal[metric][0] <= s[metric][0], (name, metric, ideal[metric], s[metric])
+        assert ideal["left_envelope"] <= s["left_envelope"]
+    assert block["ranking"]["ideal_is_ceiling"]
+
+
+def test_interval_is_the_student_t_interval_and_shift_moves_the_plan():
+    m, lo, hi = mpc.evaluate.interval(np.array([1.0, 2.0, 3.0]), 0.95)
+    # mean 2, s = 1, t(0.975, 2) = 4.303: half-width 4.303 / sqrt(3)
+    assert m == 2.0 and hi - m == pytest.approx(4.3027 / np.sqrt(3.0), rel=1e-4) and m - lo == pytest.approx(hi - m)
+    a = jnp.arange(12.0).reshape(6, 2)
+    np.testing.assert_array_equal(np.asarray(controller.shift(a, 4)), [[8, 9], [10, 11], [10, 11], [10, 11],
+                                                                       [10, 11], [10, 11]])
+
+
+def test_replanning_at_10_hz_solves_every_fifth_step(fitted):
+    models = {"quadratic-lag": helijax.load_model(fitted["quadratic-lag"])}
+    config = dataclasses.replace(TINY, baselines=(), solver=dataclasses.replace(TINY.solver, replan_hz=10.0))
+    block, fl = mpc.evaluate_models(models, config, seed=0)
+    f = fl["quadratic-lag"]
+    assert f.plan_cost.shape == (TINY.seeds, 10) and f.sticks.shape == (TINY.seeds, 50, 4)  # 1 s: 10 solves
+    assert block["rows"]["quadratic-lag"]["tasks"]["hover"]["position_rms_m"][0] < 0.5
+    with pytest.raises(helijax.errors.HelijaxError, match="must divide"):
+        mpc.evaluate_models(models, dataclasses.replace(config, solver=dataclasses.replace(config.solver,
+                                                                                           replan_hz=15.0)))
 
 
 def test_out_refuses_foreign_directories_and_needs_overwrite(fitted, flown, tmp_path, capsys):

@@ -25,10 +25,14 @@ def register(sub):
     p = sub.add_parser("mpc", help="fly the simulator with MPC on fitted models; write the table and figure")
     p.add_argument("runs", nargs="+", metavar="RUN", help="run directories written by 'helijax fit' or reproduce")
     p.add_argument("--task", nargs="+", default=None, metavar="TASK",
-                   help="tasks to fly (default: every task of the config: hover, funnel, loop)")
+                   help="tasks to fly (default: every task of the cut; full: flips rolls tictocs funnel loop)")
     p.add_argument("--config", default="paper", choices=sorted(configs.CONFIGS),
-                   help="MPC settings: paper (10 seeds, 5 s, 1 s horizon) or tiny (CI)")
-    p.add_argument("--seeds", type=positive_int, default=None, help="flights per task (default: the config's)")
+                   help="MPC settings: paper (10 s aerobatics, 0.7 s horizon) or tiny (CI)")
+    p.add_argument("--cut", default="full", choices=("full", "report"),
+                   help="full: all five tasks, 10 seeds (make mpc); report: make reproduce's (flips, funnel; 4 seeds)")
+    p.add_argument("--seeds", type=positive_int, default=None, help="flights per task (default: the cut's)")
+    p.add_argument("--replan-hz", type=float, default=None,
+                   help="solves per second, 50 (every control step) or 10 (default: the config's)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of every flight's draws")
     p.add_argument("--no-ideal", action="store_true", help="leave out the ideal controller (the simulator as model)")
     p.add_argument("--out", default=None, help="directory to write mpc.json, mpc.md and mpc.png")
@@ -39,9 +43,12 @@ def register(sub):
 
 def mpc_config(args) -> configs.MpcConfig:
     """The config's MPC settings with the command line's overrides, checked."""
-    config = configs.get(args.config).mpc
+    study = configs.get(args.config)
+    config = study.mpc_full if args.cut == "full" else study.mpc
     if args.seeds is not None:
         config = dataclasses.replace(config, seeds=args.seeds)
+    if args.replan_hz is not None:
+        config = dataclasses.replace(config, solver=dataclasses.replace(config.solver, replan_hz=args.replan_hz))
     if args.no_ideal:
         config = dataclasses.replace(config, ideal=False)
     for name in args.task or ():
@@ -60,7 +67,7 @@ def run(args):
         models[key] = model
     block, flights = mpc.evaluate_models(models, config, seed=args.seed, task_names=args.task,
                                          progress=not args.quiet)
-    table = "\n".join(mpc.mpc_table(block)) + "\n"
+    table = "\n".join(mpc.mpc_table(block) + [""] + mpc.ranking_lines(block)) + "\n"
     print(table, end="")
     if args.out:
         with outputs.staged(args.out, "mpc", overwrite=args.overwrite) as tmp:

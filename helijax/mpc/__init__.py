@@ -17,4 +17,5 @@ from helijax.mpc.evaluate import (  # noqa: F401
     models_from_fitted,
     mpc_table,
     payload,
+    ranking_lines,
 )

@@ -7,7 +7,9 @@ itself), scores the predicted states against the task's reference with the
 stage cost below, takes ``iterations`` Adam steps on the plan with the gradient
 ``∂J/∂u`` from ``jax.grad`` (projected back onto the stick box [−1, 1]), applies
 the plan's first control, and shifts the plan (and Adam's moments) by one step
-as the next solve's warm start.
+as the next solve's warm start. Replanning slower than the model rate (every
+``replan`` control steps) flies the plan's first ``replan`` controls and shifts by
+as many.
 
 Stage cost (every term is (error / scale)², so an error of one scale costs 1;
 scales in :class:`~helijax.configs.MpcCost`), averaged over the horizon::
@@ -193,14 +195,14 @@ def optimizer(solver: MpcSolver) -> optax.GradientTransformation:
     return optax.adam(solver.learning_rate, b1=solver.beta1, b2=solver.beta2)
 
 
-def shift(a_TxC):
-    """Drop the first row and repeat the last: a plan (or its Adam moments) one step on."""
-    return jnp.concatenate([a_TxC[1:], a_TxC[-1:]])
+def shift(a_TxC, steps: int = 1):
+    """Drop the first ``steps`` rows and repeat the last: a plan (or its Adam moments) ``steps`` on."""
+    return jnp.concatenate([a_TxC[steps:], jnp.repeat(a_TxC[-1:], steps, axis=0)])
 
 
-def shift_state(opt_state, plan_shape):
+def shift_state(opt_state, plan_shape, steps: int = 1):
     """Adam's moments shifted with the plan; the step count is kept."""
-    return jax.tree.map(lambda a: shift(a) if a.shape == plan_shape else a, opt_state)
+    return jax.tree.map(lambda a: shift(a, steps) if a.shape == plan_shape else a, opt_state)
 
 
 @dataclasses.dataclass(frozen=True)
