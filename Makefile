@@ -20,6 +20,9 @@ OVERWRITE ?=
 REPORT_RUNS = $(firstword $(wildcard $(OUT)/*-$(CONFIG)-$(RECIPE)-seed$(SEED)/runs))
 RUNS ?= $(if $(REPORT_RUNS),$(addprefix $(REPORT_RUNS)/,linear-accel quadratic-lag relu-net relu-deep))
 TASK ?=
+# make bench: RELU_RUN, a fitted relu-net run to compress and time (default: the make reproduce report's, if any;
+# else the benchmark fits a short one).
+RELU_RUN ?= $(if $(REPORT_RUNS),$(wildcard $(REPORT_RUNS)/relu-net))
 
 .DEFAULT_GOAL := help
 .PHONY: help setup test lint bench reproduce simulate sweep-hidden-units sweep-horizon ablate-init sweep-depth generality mpc clean
@@ -38,8 +41,8 @@ test: ## run the test suite on the CPU (what CI runs)
 lint: ## ruff over the package, experiments and tests
 	$(VENV)/bin/ruff check helijax experiments tests
 
-bench: ## speed/memory benchmarks, JSON results under bench/
-	$(PY) -m experiments.bench --out bench
+bench: ## speed/memory benchmarks, JSON results under bench/ (RELU_RUN=run: the relu-net to compress and time)
+	$(PY) -m experiments.bench --out bench $(if $(RELU_RUN),--relu-run $(RELU_RUN))
 
 simulate: ## generate the simulator data set (CONFIG=paper|tiny, SEED) into the cache under data/ that reproduce reads
 	$(VENV)/bin/helijax simulate --preset $(CONFIG) --seed $(SEED)

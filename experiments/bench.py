@@ -1,21 +1,23 @@
 """`make bench`: run every benchmark side by side in one process and write JSON.
 
 Each module in ``experiments/benchmarks/`` exposes ``run(quick: bool) -> dict``
-(medians, ratios, units in the keys). Results go to ``OUT/bench.json`` with the
-machine description, so numbers are only compared within one file.
+(medians, ratios, units in the keys); those that time or check a fitted relu-net
+(``relu_compress``, ``mpc``) also take ``relu_run``, the run given by ``--relu-run``.
+Results go to ``OUT/bench.json`` with the machine description, so numbers are only compared within one file.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import json
 import os
 import platform
 import time
 
 # module names under experiments.benchmarks, run in this order
-BENCHMARKS = ("import_stanford", "import_logs", "simulate", "relu_step", "baselines", "rollout", "mpc")
+BENCHMARKS = ("import_stanford", "import_logs", "simulate", "relu_step", "baselines", "rollout", "relu_compress", "mpc")
 
 
 def machine() -> dict:
@@ -36,12 +38,18 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default="bench", help="output directory for bench.json")
     parser.add_argument("--only", nargs="*", default=None, help="run only these benchmarks")
     parser.add_argument("--quick", action="store_true", help="small sizes (a smoke run, not for quoting)")
+    parser.add_argument("--relu-run", default=None, help="a fitted relu-net run to compress and time (default: a "
+                        "short fit made by the benchmark)")
     args = parser.parse_args(argv)
+    if args.relu_run and not os.path.isfile(os.path.join(args.relu_run, "model.json")):
+        parser.error(f"--relu-run {args.relu_run}: not a fitted run (no model.json)")
     results = {"machine": machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "results": {}}
     for name in args.only or BENCHMARKS:
         print(f"[bench] {name} ...", flush=True)
         t0 = time.perf_counter()
-        results["results"][name] = importlib.import_module(f"experiments.benchmarks.{name}").run(quick=args.quick)
+        bench = importlib.import_module(f"experiments.benchmarks.{name}")
+        extra = {"relu_run": args.relu_run} if "relu_run" in inspect.signature(bench.run).parameters else {}
+        results["results"][name] = bench.run(quick=args.quick, **extra)
         results["results"][name]["bench_wall_s"] = time.perf_counter() - t0
         print(json.dumps(results["results"][name], indent=1), flush=True)
     os.makedirs(args.out, exist_ok=True)

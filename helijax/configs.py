@@ -443,6 +443,25 @@ class MpcTask:
 
 
 @dataclasses.dataclass(frozen=True)
+class ReluCompressConfig:
+    """relu-net compressed for the controller (helijax.models.relu_compress): dead units dropped, always-on units
+    folded into a linear term, a data-weighted low-rank first layer whose rank is chosen on the validation split."""
+
+    ranks: tuple[int, ...] = (8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)  # rank grid, smallest tried first
+    one_step_tolerance: float = 0.002  # validation one-step RMS may grow by at most this fraction, every component
+    # (the issue allows 1 % on one-step and 2 s rollouts; one-step is held tighter so the rollouts stay inside too)
+    fold_always_on: bool = True  # fold units active on every training window into a linear term (exact there)
+    weight_by_error: bool = True  # weight each unit by |w_n| / its head's training one-step RMS (else by 1)
+    eigen_floor: float = 1e-12  # × the largest eigenvalue of E[p pᵀ]: directions below it carry no data
+
+    def validate(self) -> "ReluCompressConfig":
+        if not self.ranks or any(int(r) != r or r < 1 for r in self.ranks):
+            raise HelijaxError(f"relu compression ranks must be positive integers (got {self.ranks})")
+        _positive_finite("relu compression tolerance", self.one_step_tolerance)
+        return self
+
+
+@dataclasses.dataclass(frozen=True)
 class MpcConfig:
     """``helijax mpc`` and the report's MPC table: tasks, seeds, controller, plant."""
 
@@ -462,6 +481,9 @@ class MpcConfig:
     plant_substeps: int = 5  # RK4 steps per simulator interval (500 Hz, as the data)
     ideal_substeps: int = 2  # RK4 steps per control interval in the ideal controller's model (100 Hz: a fifth of
     # the plant's cost, still stable and accurate for the fastest lag, the 20 ms tail servo)
+    relu_compressed: bool = True  # the report's controller flies relu-net compressed (helijax.fitted.compress): real
+    # time for one vehicle (make bench); off, it flies the uncompressed heads in relu_matmul_dtype
+    relu_compress: ReluCompressConfig = ReluCompressConfig()
     relu_matmul_dtype: str = "bfloat16"  # operand type of relu-net's first-layer matmul in the controller's copy
     # (fp32 accumulation, as its training step): 3x faster gradients for the 30 flights flown together; for one
     # vehicle (batch 1) XLA's fp32 matvec is faster (make bench), so a deployed controller would use "float32"
@@ -480,6 +502,7 @@ class MpcConfig:
         for name in self.baselines:
             _choice("MPC baseline", name, MPC_BASELINES)
         _choice("MPC relu matmul dtype", self.relu_matmul_dtype, MATMUL_DTYPES)
+        self.relu_compress.validate()
         return self
 
     def task(self, name: str) -> MpcTask:

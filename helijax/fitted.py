@@ -30,8 +30,9 @@ import jax.numpy as jnp
 from jax import export as jax_export
 
 from helijax import features, outputs, runs
+from helijax.configs import ReluCompressConfig
 from helijax.errors import HelijaxError
-from helijax.models import stepping
+from helijax.models import relu_compress, stepping
 
 EXPORT_FORMAT = 1
 
@@ -172,3 +173,20 @@ def load_exported(path) -> ExportedModel:
     if meta.get("format_version") != EXPORT_FORMAT:
         raise HelijaxError(f"{path}: export format {meta.get('format_version')!r}, expected {EXPORT_FORMAT}")
     return ExportedModel(meta, jax_export.deserialize(bytearray(predict)), jax_export.deserialize(bytearray(step)))
+
+
+# ----------------------------------------------------------------------------- relu-net compressed for control
+
+
+def compress(model: Model, prepared, config=None) -> tuple[Model, Any]:
+    """relu-net with its heads compressed (:mod:`helijax.models.relu_compress`): ``-> (model, choice)``.
+
+    ``prepared`` is the data it was fitted on: unit activity and E[p pᵀ] come from
+    its training split, the rank from its validation split (the test split is
+    never read). The result predicts, steps and rolls out like ``model`` (same
+    name, window and controls) at a fraction of the cost per sample.
+    """
+    if model.name != "relu-net":
+        raise HelijaxError(f"only relu-net can be compressed (got {model.name})")
+    cparams, choice = relu_compress.choose(model.params, prepared, (config or ReluCompressConfig()).validate())
+    return dataclasses.replace(model, params=cparams, predict_window=relu_compress.predict_window), choice

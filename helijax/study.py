@@ -34,6 +34,7 @@ from helijax import evaluation, features, models, mpc, outputs, plots, report, r
 from helijax.configs import StudyConfig
 from helijax.data import cache, pipeline
 from helijax.dynamics import F_NAMES
+from helijax.fitted import compress
 from helijax.models import linear, predict_split, relu
 from helijax.training import multistep
 from helijax.version import __version__
@@ -295,6 +296,8 @@ def fly_models(prepared, config: StudyConfig, res: Results, seed: int, progress:
     """The report's MPC table: each of ``config.mpc.models`` steering the simulator (``helijax.mpc``)."""
     fitted = {m: res.fitted[m] for m in config.mpc.models if m in res.fitted}
     models_ = mpc.models_from_fitted(fitted, prepared.rate_hz, prepared.num_lags, prepared.control_names)
+    if config.mpc.relu_compressed and "relu-net" in models_:  # the real-time controller's relu-net (make bench)
+        models_["relu-net"], _ = compress(models_["relu-net"], prepared, config.mpc.relu_compress)
     return mpc.evaluate_models(models_, config.mpc, seed=seed, progress=progress)
 
 

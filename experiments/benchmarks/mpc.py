@@ -8,14 +8,20 @@ about ``iterations`` gradients, so the gradient (a forward and a reverse pass
 through every predicted sample) is what dominates; for relu-net that is
 streaming its six heads' first-layer W (6 × 390 × 2500) twice per sample.
 
-Timing depends on a model's shape, not its weights: the closed-form models are
-fitted on the simulator's cached ``paper`` preset (``tiny`` with ``--quick``),
-the networks initialised at their paper / default sizes, as in
-``benchmarks/rollout.py``. relu-net is timed with the controller's bf16 copy of
-W (the config's default, 3x faster for the 30 flights the report flies together)
-and with fp32, which is the faster of the two for one vehicle: at batch 1 the
-step is a matrix-vector product bound by streaming W, and XLA's CPU bf16
-matvec does not reach fp32's speed.
+Timing depends on a model's shape, not its weights, except for the compressed
+relu-net, whose shape (units kept, rank) is chosen from trained weights on
+data: the closed-form models are fitted on the simulator's cached ``paper``
+preset (``tiny`` with ``--quick``), relu-deep and the MLP initialised at their
+default sizes, and relu-net is the fitted run of :mod:`.relu_compress` (the
+same model uncompressed and compressed). relu-net uncompressed is timed in fp32
+(the faster of its two copies for one vehicle: at batch 1 the step is a
+matrix-vector product bound by streaming W, and XLA's CPU bf16 matvec does not
+reach fp32's speed) and with the bf16 copy the report's 30 flights use.
+
+Every row is timed in one process, side by side, in ``ROUNDS`` interleaved
+rounds (each round times every row once, ``repeats`` calls each), so a change
+of load during the run hits all rows alike; the medians over all calls are
+reported, with the load average before and after.
 """
 
 from __future__ import annotations
@@ -28,9 +34,10 @@ import time
 import jax
 import jax.numpy as jnp
 
-from helijax import configs, features, mpc, training
+from experiments.benchmarks import relu_compress
+from helijax import configs, mpc, training
 from helijax.data import cache, pipeline
-from helijax.models import deep, get, relu
+from helijax.models import CLOSED_FORM, deep, get, mlp
 from helijax.mpc import closed_loop, controller, plant, tasks
 
 
@@ -40,32 +47,32 @@ def _prepared(quick: bool):
     return pipeline.prepare(parts, p.rate_hz, p.horizon_s, 0, p.split)
 
 
-def _fitted(prepared, quick: bool) -> dict:
-    """``{name: (spec, params)}``: the report's MPC models at their paper sizes."""
-    out = {name: (get(name), training.fit(name, prepared)[0]) for name in ("linear-accel", "quadratic-lag")}
+def _fitted(prepared, quick: bool, relu_run) -> tuple[dict, dict]:
+    """``({name: (spec, params)}, {name: Model})``: every registry model (the networks at their default sizes),
+    and relu-net fitted, uncompressed and compressed (:mod:`.relu_compress`)."""
+    out = {name: (get(name), training.fit(name, prepared)[0]) for name in CLOSED_FORM}
     base = out["quadratic-lag"][1]
-    train = prepared.splits["train"]
-    win = features.flat_window(train.xy, train.index[:20000], train.num_lags)
-    n = 64 if quick else configs.PAPER_HIDDEN_UNITS
-    heads = relu.init_exemplar(jax.random.PRNGKey(0), win, n, unit_gain=True)
-    out["relu-net"] = (get("relu-net"), {"base": _f32(base), "heads": heads})
     cfg = configs.tiny_deep() if quick else configs.DeepConfig()
     out["relu-deep"] = (get("relu-deep"), deep.init_params(prepared, cfg, jax.random.PRNGKey(0), _f32(base)))
-    return out
+    mcfg = configs.tiny_mlp() if quick else configs.MLPConfig()
+    out["mlp"] = (get("mlp"), mlp.init_params(prepared, mcfg, jax.random.PRNGKey(0)))
+    relu_net, compressed, *_ = relu_compress.relu_pair(quick, relu_run)
+    return out, {"relu-net (fp32)": relu_net, "relu-net (bf16 copy)": controller.controller_model(relu_net, "bfloat16"),
+                 "relu-net compressed": controller.controller_model(compressed)}
 
 
 def _f32(base):
     return dataclasses.replace(base, coef=jnp.asarray(base.coef, jnp.float32))
 
 
-def _median_ms(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))
+def _times_ms(fn, *args, repeats: int) -> list[float]:
+    """Wall times of ``repeats`` calls [ms] (the caller has compiled ``fn`` already)."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        times.append(1e3 * (time.perf_counter() - t0))
+    return times
 
 
 def _hover(dt: float, horizon: int):
@@ -77,7 +84,12 @@ def _hover(dt: float, horizon: int):
     return pl, plant.observe(pl), ref, u_trim
 
 
-def _time_policy(policy, pl, s, ref, u_trim, horizon: int, repeats: int) -> dict:
+ROUNDS = 3  # interleaved rounds over all rows (see the module docstring)
+PARTS = ("control_step", "forward_rollout", "gradient")
+
+
+def _timers(policy, pl, s, ref, u_trim, horizon: int) -> dict:
+    """``{part: (jitted fn, args)}`` for one policy: a control step, a forward rollout, a plan-cost gradient."""
     pstate = policy.init(pl, s, u_trim, horizon)
     act = jax.jit(lambda p, st, ss, r: p.act(st, ss, r, False)[0])
     dyn, ctx = policy.dyn, pstate[0]
@@ -86,32 +98,42 @@ def _time_policy(policy, pl, s, ref, u_trim, horizon: int, repeats: int) -> dict
     problem = controller.Problem(ctx=ctx, s=s, u_last=u_trim, ref=ref)
     grad = jax.jit(lambda d, pb, u: jax.grad(lambda uu: controller.plan_cost(
         d, pb.ctx, pb.s, uu, pb.u_last, u_trim, pb.ref, policy.dt, policy.cost))(u))
-    return {"control_step_ms": round(_median_ms(act, policy, pstate, s, ref, repeats=repeats), 2),
-            "forward_rollout_ms": round(_median_ms(fwd, dyn, ctx, s, plan, repeats=repeats), 2),
-            "gradient_ms": round(_median_ms(grad, dyn, problem, plan, repeats=repeats), 2)}
+    return {"control_step": (act, (policy, pstate, s, ref)), "forward_rollout": (fwd, (dyn, ctx, s, plan)),
+            "gradient": (grad, (dyn, problem, plan))}
 
 
-def run(quick: bool) -> dict:
+def run(quick: bool, relu_run: str | None = None) -> dict:
     config = configs.MpcConfig()
     prepared = _prepared(quick)
     dt = 1.0 / prepared.rate_hz
     horizon = int(round(config.solver.horizon_s * prepared.rate_hz))
     pl, s, ref, u_trim = _hover(dt, horizon)
-    models = mpc.models_from_fitted(_fitted(prepared, quick), prepared.rate_hz, prepared.num_lags,
-                                    prepared.control_names)
-    rows = {name: controller.controller_model(m, config.relu_matmul_dtype) for name, m in models.items()}
-    rows["relu-net (fp32)"] = models["relu-net"]
+    fitted, relu_rows = _fitted(prepared, quick, relu_run)
+    rows = mpc.models_from_fitted(fitted, prepared.rate_hz, prepared.num_lags, prepared.control_names)
+    rows.update(relu_rows)
     result = {"horizon_steps": horizon, "iterations_per_step": config.solver.iterations,
-              "real_time_budget_ms": 1e3 * dt, "load_average_1min": os.getloadavg()[0]}
-    repeats = 3 if quick else 10
-    for name, model in rows.items():
-        policy = closed_loop.Mpc(dyn=controller.LearnedDynamics(model), u_trim=u_trim, dt=dt, cost=config.cost,
-                                 solver=config.solver)
-        result[name] = _time_policy(policy, pl, s, ref, u_trim, horizon, repeats)
-    ideal = plant.simulator_dynamics(dt, config.ideal_substeps)
-    policy = closed_loop.Mpc(dyn=ideal, u_trim=u_trim, dt=dt, cost=config.cost, solver=config.solver)
-    result[mpc.IDEAL] = _time_policy(policy, pl, s, ref, u_trim, horizon, repeats)
-    result["real_time"] = {name: r["control_step_ms"] < result["real_time_budget_ms"] for name, r in result.items()
-                           if isinstance(r, dict)}
+              "real_time_budget_ms": 1e3 * dt, "relu_net": relu_compress.relu_pair(quick, relu_run)[4],
+              "rounds": ROUNDS, "load_average_1min": os.getloadavg()[0]}
+    policies = {name: closed_loop.Mpc(dyn=controller.LearnedDynamics(m), u_trim=u_trim, dt=dt, cost=config.cost,
+                                      solver=config.solver) for name, m in rows.items()}
+    policies[mpc.IDEAL] = closed_loop.Mpc(dyn=plant.simulator_dynamics(dt, config.ideal_substeps), u_trim=u_trim,
+                                          dt=dt, cost=config.cost, solver=config.solver)
+    timers = {name: _timers(pol, pl, s, ref, u_trim, horizon) for name, pol in policies.items()}
+    for parts in timers.values():  # compile (and warm) everything before any timing
+        for fn, args in parts.values():
+            jax.block_until_ready(fn(*args))
+    repeats = 2 if quick else 5
+    times = {name: {part: [] for part in PARTS} for name in timers}
+    for _ in range(ROUNDS):
+        for name, parts in timers.items():
+            for part, (fn, args) in parts.items():
+                times[name][part] += _times_ms(fn, *args, repeats=repeats)
+    for name, parts in times.items():
+        result[name] = {f"{part}_ms": round(statistics.median(t), 2) for part, t in parts.items()}
+        result[name]["control_step_ms_range"] = [round(min(parts["control_step"]), 2),
+                                                 round(max(parts["control_step"]), 2)]
+    ref_ms = result["relu-net (fp32)"]["control_step_ms"]
+    result["speedup_vs_relu_net_fp32"] = {name: round(ref_ms / result[name]["control_step_ms"], 2) for name in times}
+    result["real_time"] = {name: result[name]["control_step_ms"] < result["real_time_budget_ms"] for name in times}
     result["load_average_1min_after"] = os.getloadavg()[0]
     return result

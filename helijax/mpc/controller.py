@@ -44,7 +44,7 @@ from flax import struct
 from helijax import dynamics, features, rotations
 from helijax.configs import MpcCost, MpcSolver
 from helijax.fitted import Model
-from helijax.models import linear
+from helijax.models import linear, relu_compress
 from helijax.mpc.tasks import Track
 
 # ----------------------------------------------------------------------------- the controller's models
@@ -88,12 +88,18 @@ def controller_model(model: Model, matmul_dtype: str = "float32") -> Model:
 
     A predicted sample of relu-net streams its six heads' first-layer W
     (6 × 390 × 2500, 23 MB in fp32) once forward and once in the reverse pass;
-    that is the controller's dominant cost. In bf16 (fp32 accumulation, the
-    operands its ``fast`` and ``paper`` training steps used) with W also stored
-    transposed for the reverse pass, a gradient costs about 40 % of the fp32
-    autodiff one. Other models, and ``"float32"``, are returned as they are.
+    that is the controller's dominant cost. The real-time answer is a compressed
+    relu-net (:func:`helijax.fitted.compress`: dead units dropped, a low-rank
+    first layer chosen on validation), which is returned as it is: its layers
+    are small enough that plain fp32 autodiff is the fast path. For the
+    uncompressed heads, in bf16 (fp32 accumulation, the operands its ``fast``
+    and ``paper`` training steps used) with W also stored transposed for the
+    reverse pass, a gradient costs about 40 % of the fp32 autodiff one when many
+    flights are flown together. Other models, and ``"float32"``, are returned as they are.
     """
     params = model.params
+    if relu_compress.is_compressed(params):
+        return model
     if matmul_dtype == "float32" or not (isinstance(params, dict) and "heads" in params):
         return model
     return dataclasses.replace(model, params={"base": params["base"], "eta": relu_eta_params(params["heads"],
