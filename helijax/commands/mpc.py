@@ -16,9 +16,9 @@ import dataclasses
 import json
 import os
 
-from helijax import configs, mpc, outputs, plots
-from helijax.commands.common import nonnegative_int, positive_int
-from helijax.fitted import load_model
+from helijax import configs, mpc, outputs, plots, runs
+from helijax.commands.common import nonnegative_int, positive_int, prepare_data
+from helijax.fitted import compress, load_model
 
 
 def register(sub):
@@ -31,6 +31,8 @@ def register(sub):
     p.add_argument("--seeds", type=positive_int, default=None, help="flights per task (default: the config's)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of every flight's draws")
     p.add_argument("--no-ideal", action="store_true", help="leave out the ideal controller (the simulator as model)")
+    p.add_argument("--relu-uncompressed", action="store_true",
+                   help="fly relu-net with its full heads (default: compressed for real time, from its run's data)")
     p.add_argument("--out", default=None, help="directory to write mpc.json, mpc.md and mpc.png")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier MPC directory at --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -44,9 +46,25 @@ def mpc_config(args) -> configs.MpcConfig:
         config = dataclasses.replace(config, seeds=args.seeds)
     if args.no_ideal:
         config = dataclasses.replace(config, ideal=False)
+    if args.relu_uncompressed:
+        config = dataclasses.replace(config, relu_compressed=False)
     for name in args.task or ():
         config.task(name)
     return config.validate()
+
+
+def controller_model(run_dir, model, config: configs.MpcConfig):
+    """relu-net compressed for real time (``config.relu_compressed``) from the data its run records; else as is."""
+    if model.name != "relu-net" or not config.relu_compressed:
+        return model
+    meta = runs.read_meta(run_dir)
+    data = (meta.get("data") or {}).get("path")
+    if not data or not os.path.isdir(data):
+        print(f"warning: {run_dir}: its dataset ({data}) is not here to compress relu-net; flying it uncompressed")
+        return model
+    prep = meta["prepare"]
+    prepared = prepare_data(data, float(prep["rate_hz"]), float(prep["horizon_s"]), int(prep["seed"]), prep["split"])
+    return compress(model, prepared, config.relu_compress)[0]
 
 
 def run(args):
@@ -55,7 +73,7 @@ def run(args):
         outputs.check_target(args.out, "mpc", overwrite=args.overwrite)
     models = {}
     for run_dir in args.runs:
-        model = load_model(run_dir)
+        model = controller_model(run_dir, load_model(run_dir), config)
         key = model.name if model.name not in models else f"{model.name}@{os.path.basename(os.path.normpath(run_dir))}"
         models[key] = model
     block, flights = mpc.evaluate_models(models, config, seed=args.seed, task_names=args.task,
