@@ -261,7 +261,11 @@ def tiny_deep(**overrides) -> DeepConfig:
 
 @dataclasses.dataclass(frozen=True)
 class MultistepConfig:
-    """K-step fine-tuning recipe (Adam, clipped) for ``relu-deep``."""
+    """K-step fine-tuning recipe (Adam, clipped) for ``relu-deep`` and ``relu-net`` (``relu-net-ms``).
+
+    The fields after ``max_to_keep`` are read by relu-net's fine-tune only
+    (:func:`helijax.training.multistep.fine_tune_relu`); :func:`relu_multistep` is its default.
+    """
 
     rollout_steps: int = 25  # K_r, samples per training rollout (0.5 s at 50 Hz); 1 = the one-step loss
     state_weight: float = 0.0  # λ, weight of the state term (dimensionless; both terms are unit-scale)
@@ -273,16 +277,59 @@ class MultistepConfig:
     chunk_steps: int = 250  # steps per jitted chunk; validation checked after each
     select_best: bool = True  # keep the chunk-end params with the lowest validation rollout loss
     max_to_keep: int = 2  # checkpoints kept on disk
+    # relu-net only:
+    curriculum: tuple[int, ...] = ()  # K_r of each stage, each trained ``steps``; (): one stage at rollout_steps
+    matmul_dtype: str = "float32"  # operand type of η's first-layer matmuls (fp32 accumulation): bfloat16 | float32
+    val_horizons_s: tuple[float, ...] = (0.5, 1.0, 2.0)  # s after each validation start where rollouts are scored
+    val_start_stride_s: float | None = None  # s between validation rollout starts in a part; None: t0 = K only
+    val_one_step_weight: float = 1.0  # weight of the one-step term in the selection score (the rollout term: 1)
+    val_one_step_examples: int = 4096  # validation windows of the one-step term (evenly spaced over the split)
 
     def validate(self) -> "MultistepConfig":
-        _positive_ints(self, ("rollout_steps", "steps", "batch_size", "chunk_steps", "max_to_keep"))
+        _positive_ints(self, ("rollout_steps", "steps", "batch_size", "chunk_steps", "max_to_keep",
+                              "val_one_step_examples"))
         _choice("multistep training", self.training, DEEP_TRAINING)
         _positive_finite("multistep learning rate", self.learning_rate)
+        _choice("multistep matmul dtype", self.matmul_dtype, MATMUL_DTYPES)
+        if any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in self.curriculum):
+            raise HelijaxError(f"multistep curriculum must be positive integers (got {self.curriculum})")
+        if not self.val_horizons_s or not all(math.isfinite(h) and h > 0 for h in self.val_horizons_s):
+            raise HelijaxError(f"multistep validation horizons must be positive seconds (got {self.val_horizons_s})")
+        if not (math.isfinite(self.val_one_step_weight) and self.val_one_step_weight >= 0):
+            raise HelijaxError(f"multistep one-step weight must be finite and ≥ 0 (got {self.val_one_step_weight})")
         return self
 
     def optimizer_config(self) -> OptimizerConfig:
         return OptimizerConfig(name="adam", learning_rate=self.learning_rate, schedule="cosine",
                                steps=max(self.steps, 1), end_fraction=0.1, clip_norm=self.clip_norm)
+
+
+def relu_multistep(**overrides) -> MultistepConfig:
+    """relu-net-ms: relu-net's η heads through their own rollouts, K_r = 5 -> 10 -> 25 (0.1, 0.2, 0.5 s at 50 Hz).
+
+    Small batches and bf16 matmuls: a K-step gradient of relu-net streams its
+    23 MB first layer three times per predicted sample.
+    """
+    base = MultistepConfig(curriculum=(5, 10, 25), rollout_steps=25, steps=200, batch_size=16, learning_rate=1e-4,
+                           chunk_steps=200, matmul_dtype="bfloat16")
+    return dataclasses.replace(base, **overrides)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReluMultistepRecipe:
+    """``relu-net-ms``: relu-net fitted one step ahead by ``recipe``, then its η heads K-step fine-tuned."""
+
+    recipe: ReluRecipe = dataclasses.field(default_factory=lambda: fast_recipe())
+    multistep: MultistepConfig = dataclasses.field(default_factory=lambda: relu_multistep())
+
+    @property
+    def max_to_keep(self) -> int:
+        return self.recipe.max_to_keep
+
+    def validate(self) -> "ReluMultistepRecipe":
+        self.recipe.validate()
+        self.multistep.validate()
+        return self
 
 
 # ----------------------------------------------------------------------------- beyond the paper: the generic MLP
@@ -339,10 +386,11 @@ class Envelope:
 class RolloutConfig:
     """What to simulate and where to score it."""
 
-    horizon_s: float = 2.0  # s, length of each rollout (the longest reported horizon)
-    start_stride_s: float | None = 2.0  # s between start points in a part; None: only t0 = K
+    horizon_s: float = 5.0  # s, length of each rollout (the longest reported horizon)
+    # s between start points in a part; None: only t0 = K. 2.5 s: two 5 s rollouts per 10 s part (t0 = H, H + 2.5 s)
+    start_stride_s: float | None = 2.5
     # s; Abbeel et al. 2005; Mohajerin & Waslander 2019 (1.9 s); temporal-convolution quadrotor work (0.9 s)
-    report_horizons_s: tuple[float, ...] = (0.5, 1.0, 2.0)
+    report_horizons_s: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0)
     curve_every_s: float = 0.1  # s, resolution of the error-against-horizon curve
     envelope: Envelope = Envelope()
 
@@ -545,6 +593,7 @@ class StudyConfig:
     mlp: MLPConfig = MLPConfig()  # the generic MLP, the row to beat
     multistep: MultistepConfig = MultistepConfig(steps=1000)  # its K-step fine-tune (shortened to keep
     # make reproduce under 20 min on 2 cores; its validation loss is nearly flat after 1000 steps)
+    relu_multistep: MultistepConfig = relu_multistep()  # relu-net-ms: the main relu-net's K-step fine-tune
     rollout: RolloutConfig = RolloutConfig()  # multi-step evaluation of every model
     depth_sweep: DepthSweep = DepthSweep()  # make sweep-depth
     generality: GeneralitySweep = GeneralitySweep()  # make generality
@@ -583,6 +632,8 @@ def tiny() -> StudyConfig:
         deep=tiny_deep(),
         mlp=tiny_mlp(),
         multistep=dataclasses.replace(MultistepConfig(), rollout_steps=5, steps=100, batch_size=16, chunk_steps=50),
+        relu_multistep=relu_multistep(curriculum=(3, 5), steps=20, batch_size=8, chunk_steps=10,
+                                      val_horizons_s=(0.5, 1.0), val_one_step_examples=1024),
         rollout=RolloutConfig(horizon_s=1.0, report_horizons_s=(0.5, 1.0)),
         depth_sweep=DepthSweep(depths=(0, 2), width=32, steps=200, batch_size=64, multistep_steps=(10,),
                                multistep_train_steps=60),

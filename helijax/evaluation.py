@@ -136,12 +136,31 @@ def improvement_over(metrics: dict, base: str = BASELINE) -> dict:
     return out
 
 
+F_V = F_NAMES[:3]  # the linear accelerations: f_ω is predictable by differencing the ω in the window
+
+
+def mean_improvement(metrics: dict, base: str = BASELINE) -> dict:
+    """Mean over components of the improvement % over ``base``: ``{model: {"all_six": %, "f_v": %}}``.
+
+    ``all_six`` averages the six per-component improvements, ``f_v`` the three linear ones only (f_ω's
+    improvement is mostly numerical differentiation of the window's ω, so f_v says more about the model).
+    """
+    imp = improvement_over(metrics, base)
+
+    def mean(vals):
+        vals = [v for v in vals if v is not None]
+        return float(np.mean(vals)) if vals else None
+
+    return {m: {"all_six": mean(i[c] for c in F_NAMES), "f_v": mean(i[c] for c in F_V)} for m, i in imp.items()}
+
+
 def with_improvement(metrics: dict, base: str = BASELINE) -> dict:
     """``metrics`` with an ``"improvement_pct"`` entry per model when ``base`` is present (else unchanged)."""
     if base not in metrics:
         return metrics
-    imp = improvement_over(metrics, base)
-    return {model: dict(entry, improvement_pct=imp[model]) for model, entry in metrics.items()}
+    imp, mean = improvement_over(metrics, base), mean_improvement(metrics, base)
+    return {model: dict(entry, improvement_pct=imp[model], mean_improvement_pct=mean[model])
+            for model, entry in metrics.items()}
 
 
 def write_metrics(path, metrics: dict) -> None:
@@ -227,9 +246,12 @@ def state_errors(pred, true) -> dict[str, np.ndarray]:
 
 
 def _rms_at(errs, alive, step: int) -> dict:
-    """RMS of each error over the rollouts alive at ``step``; None (JSON null) when none survive."""
+    """RMS of each error over the rollouts alive at ``step``; None (JSON null) when none survive.
+
+    ``left`` is the fraction of all rollouts that have left the envelope by then.
+    """
     keep = alive[:, step]
-    out = {"n": int(keep.sum()), "diverged": int((~keep).sum())}
+    out = {"n": int(keep.sum()), "diverged": int((~keep).sum()), "left": float(np.mean(~keep)) if keep.size else None}
     for k, e in errs.items():
         out[k] = float(np.sqrt(np.mean(e[keep, step] ** 2))) if keep.any() else None
     return out
@@ -286,6 +308,30 @@ def evaluate_rollouts(fitted: dict, split, maneuver_names, config: RolloutConfig
         out[name], wall[name] = rollout_metrics(result, maneuver_names, config), result.wall_s
     return {"models": out, "config": rollout_config_json(config), "wall_s": wall,
             "total_wall_s": time.perf_counter() - t0}
+
+
+def evaluate_model_rollouts(spec, params, prepared, split_name: str = "test", config: RolloutConfig = ROLLOUT) -> dict:
+    """:func:`rollout_metrics` of a registry model's rollouts on ``prepared.splits[split_name]``."""
+    result = rollout.rollout_parts(spec.predict_window, params, prepared.splits[split_name], config)
+    return rollout_metrics(result, prepared.maneuver_names, config)
+
+
+def group_rms(rms: dict, names=F_V) -> float:
+    """RMS over a group of components (e.g. f_v) from per-component RMS: sqrt(mean_k RMS_k²)."""
+    return float(np.sqrt(np.mean([rms[n] ** 2 for n in names])))
+
+
+def score_line(entry: dict) -> str:
+    """One line of a model's one-step and free-run scores, for the command line."""
+    rms = entry["rms"]
+    text = f"one-step RMS overall {rms['overall']:.4g}, f_v {group_rms(rms):.4g} m/s², fv_z {rms['fv_z']:.4g}"
+    roll = entry.get("rollout")
+    if roll:
+        cells = [f"{h} s {_fmt(b['position'], 2)} m / {_fmt(b['v'], 2)} m/s / {_fmt(b['attitude'], 1)}°"
+                 for h, b in roll["horizons"].items()]
+        text += (f"; free run pos / v / att at {', '.join(cells)}; "
+                 f"{100 * roll['divergence']['fraction']:.1f} % left the envelope")
+    return text
 
 
 def rollout_config_json(config: RolloutConfig) -> dict:

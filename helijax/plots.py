@@ -34,6 +34,7 @@ MODEL_COLOURS: dict[str, str] = {
     "linear-lag-states": "#CC79A7",  # reddish purple
     "relu-net": "#D55E00",  # vermillion
     "relu-deep": "#56B4E9",  # sky blue
+    "relu-net-ms": "#AA4499",  # purple (relu-net's K-step fine-tune)
 }
 MODEL_MARKERS: dict[str, str] = {
     "linear-accel": "o",
@@ -42,6 +43,7 @@ MODEL_MARKERS: dict[str, str] = {
     "linear-lag-states": "D",
     "relu-net": "v",
     "relu-deep": "P",
+    "relu-net-ms": "p",
 }
 DISPLAY_NAMES: dict[str, str] = {
     "linear-accel": "Linear Accel",
@@ -50,6 +52,7 @@ DISPLAY_NAMES: dict[str, str] = {
     "linear-lag-states": "Linear Lag + states",
     "relu-net": "ReLU Net",
     "relu-deep": "ReLU Deep",
+    "relu-net-ms": "ReLU Net, K-step tuned",
 }
 MODEL_ORDER: tuple[str, ...] = tuple(MODEL_COLOURS)
 OBSERVED_COLOUR = "#000000"

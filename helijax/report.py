@@ -14,6 +14,7 @@ NAMES = {
     "linear-lag-states": "Linear Lag + past states (ablation)",
     "relu-net": "ReLU Network (Eq. 6-8)",
     "relu-deep": "ReLU deep (beyond the paper)",
+    "relu-net-ms": "ReLU Network + K-step fine-tune",
     "relu-deep-multistep": "ReLU deep + multi-step fine-tune",
     "mlp": "Generic MLP 2×256 (the row to beat)",
 }
@@ -51,6 +52,61 @@ def headline(metrics: dict, paper: dict) -> list[str]:
     ]
     out = ["| quantity | this run | paper |", "|---|---:|---:|"]
     out += [f"| {name} | {_f(ours)} | {_f(theirs)} |" for name, ours, theirs in rows]
+    return out
+
+
+def _horizons(metrics: dict) -> list[str]:
+    rolled = [e["rollout"] for e in metrics.values() if "rollout" in e]
+    return list(rolled[0]["horizons"]) if rolled else []
+
+
+def scoreboard(metrics: dict) -> list[str]:
+    """Every model one step ahead and in free runs, side by side: the report's and README's headline table.
+
+    One step: overall test RMS and the mean per-component improvement over Linear Accel, over all six
+    components and over f_v alone. Free run: RMS position, velocity and attitude error h seconds after each
+    start (over the rollouts still inside the envelope), and the fraction that left it by the last horizon.
+    """
+    hs = _horizons(metrics)
+    mean = evaluation.mean_improvement(metrics) if "linear-accel" in metrics else {}
+    head = ["model", "one-step RMS overall", "vs Linear Accel, all six", "vs Linear Accel, f_v"]
+    head += [f"@{h} s: pos [m] / v [m/s] / att [°]" for h in hs] + (["left the envelope"] if hs else [])
+    out = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for m, e in metrics.items():
+        imp = mean.get(m, {})
+        cells = [_f(e["rms"]["overall"], 3), f"{_f(imp.get('all_six'), 1)} %", f"{_f(imp.get('f_v'), 1)} %"]
+        roll = e.get("rollout")
+        for h in hs:
+            b = (roll or {}).get("horizons", {}).get(h)
+            cells.append("–" if b is None else f"{_f(b['position'])} / {_f(b['v'])} / {_f(b['attitude'], 1)}")
+        if hs:
+            cells.append("–" if roll is None else f"{100 * roll['divergence']['fraction']:.1f} %")
+        out.append(f"| {NAMES.get(m, m)} | " + " | ".join(cells) + " |")
+    return out
+
+
+GOAL_HORIZON = "2"  # s, the horizon of the rollout goal (issue 21): attitude error there
+
+
+def rollout_goal(metrics: dict) -> list[str]:
+    """The free-run goal in one line each: the best helijax model's attitude error at 2 s against Linear Accel's
+    (at most half) and the MLP's (no worse), and the fine-tuned relu-net against the MLP."""
+    def att(m):
+        b = metrics.get(m, {}).get("rollout", {}).get("horizons", {}).get(GOAL_HORIZON)
+        return None if b is None else b["attitude"]
+
+    ours = {m: att(m) for m in metrics if m not in ("mlp", "linear-accel") and att(m) is not None}
+    if not ours or att("linear-accel") is None or att("mlp") is None:
+        return []
+    best = min(ours, key=ours.get)
+    la, mlp = att("linear-accel"), att("mlp")
+    yes = lambda b: "yes" if b else "**no**"  # noqa: E731
+    out = [f"- Attitude error {GOAL_HORIZON} s into a free run: the best helijax model, {NAMES.get(best, best)}, "
+           f"{_f(ours[best], 1)}° against Linear Accel's {_f(la, 1)}° (at most half: {yes(ours[best] <= la / 2)}) and "
+           f"the MLP's {_f(mlp, 1)}° (no worse: {yes(ours[best] <= mlp)})."]
+    for m in ("relu-net", "relu-net-ms"):
+        if m in ours:
+            out.append(f"- {NAMES.get(m, m)}: {_f(ours[m], 1)}° (no worse than the MLP: {yes(ours[m] <= mlp)}).")
     return out
 
 
@@ -196,15 +252,16 @@ def rollout_table(metrics: dict) -> list[str]:
         return []
     hs = list(metrics[models[0]]["rollout"]["horizons"])
     out = ["| model | " + " | ".join(f"v @{h}s [m/s] | ω @{h}s [rad/s] | att @{h}s [deg] | pos @{h}s [m]" for h in hs)
-           + " | diverged |", "|---" * (1 + 4 * len(hs) + 1) + "|"]
+           + " | left the envelope |", "|---" * (1 + 4 * len(hs) + 1) + "|"]
     for m in models:
         r = metrics[m]["rollout"]
         cells = []
         for h in hs:
-            b = r["horizons"][h]
-            cells += [_f(b["v"]), _f(b["w"]), _f(b["attitude"], 1), _f(b["position"])]
+            b = r["horizons"].get(h)
+            cells += ["–"] * 4 if b is None else [_f(b["v"]), _f(b["w"]), _f(b["attitude"], 1), _f(b["position"])]
         d = r["divergence"]
-        out.append(f"| {NAMES.get(m, m)} | " + " | ".join(cells) + f" | {d['count']} / {r['num_rollouts']} |")
+        out.append(f"| {NAMES.get(m, m)} | " + " | ".join(cells)
+                   + f" | {d['count']} / {r['num_rollouts']} ({100 * d['fraction']:.1f} %) |")
     return out
 
 
@@ -221,6 +278,17 @@ def base_lines(metrics: dict, base: dict | None) -> list[str]:
                        f"{roll['divergence']['count']} of its {roll['num_rollouts']} own rollouts leave the envelope; "
                        "relu-net's rollouts above show whether the net inherits that.")
     return out
+
+
+def _scoreboard_section(metrics: dict) -> list[str]:
+    if not _horizons(metrics):
+        return []
+    return ["### One step ahead and in free runs, every model", "",
+            "One step: the paper's score (Eq. 2), overall RMS and the mean per-component improvement over Linear "
+            "Accel, on all six components and on f_v alone (f_ω is mostly numerical differentiation of the window's "
+            "ω). Free run: Eq. 1 integrated with the model's own f from a logged start and window, logged controls; "
+            "RMS error h seconds in, over the rollouts still inside the envelope.", "",
+            *scoreboard(metrics), "", *rollout_goal(metrics), ""]
 
 
 def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
@@ -242,6 +310,7 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
         "",
         *headline(metrics, paper),
         "",
+        *_scoreboard_section(metrics),
         *ordering(metrics),
         "",
         "## Test RMS per component (fv: m/s², fw: rad/s²)",

@@ -9,8 +9,9 @@
 4. the ReLU Network Model (Eq. 6–8) with the chosen recipe;
 5. the initialisation ablation (Section V-C, Fig. 4);
 6. train / validation RMS against N (Fig. 6);
-7. beyond the paper: ``relu-deep`` and its multi-step fine-tune;
-8. multi-step rollouts of every model;
+7. beyond the paper: ``relu-deep`` and its multi-step fine-tune, and ``relu-net-ms``: the
+   relu-net of stage 4 K-step fine-tuned through its own rollouts;
+8. multi-step rollouts of every model (0.5, 1, 2 and 5 s);
 9. figures and ``report.md``.
 
 No number in the report is typed in: each comes from this run. Every model is
@@ -31,7 +32,7 @@ import jax
 import numpy as np
 
 from helijax import evaluation, features, models, mpc, outputs, plots, report, runs, sweeps, training
-from helijax.configs import StudyConfig
+from helijax.configs import ReluMultistepRecipe, StudyConfig
 from helijax.data import cache, pipeline
 from helijax.dynamics import F_NAMES
 from helijax.models import linear, predict_split, relu
@@ -192,7 +193,7 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
     run_dir = os.path.abspath(report_dir(config, seed, recipe, label, out_root))
     outputs.check_target(run_dir, "report", overwrite=overwrite)
     fly_mpc = extensions and data_dir is None and config.sim_vehicle == "n9"  # the plant is the n9 simulator
-    stages = Stages(total=(11 if extensions else 9) + fly_mpc)
+    stages = Stages(total=(12 if extensions else 9) + fly_mpc)
     key = jax.random.PRNGKey(seed)
     parts, data_path = stages.run("data", cache.load_or_simulate, config.sim_preset, seed, data_dir, cache_root,
                                   progress, config.sim_vehicle, config.sim_via)
@@ -218,6 +219,10 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
         if extensions:
             extra = stages.run("beyond the paper: relu-deep, multi-step fine-tune", fit_extensions, prepared,
                                config, key, res, progress)
+            ms = config.relu_multistep
+            ks = " -> ".join(str(k) for k in (ms.curriculum or (ms.rollout_steps,)))
+            extra["relu-net-ms"] = stages.run(f"relu-net K-step fine-tune (K = {ks})", fine_tune_relu, prepared,
+                                              config, main_recipe, relu_params, key, res, progress)
             extra["rollout"] = stages.run("multi-step rollouts of every model", rollouts, prepared, config, res)
         mpc_flights = None
         if fly_mpc:
@@ -289,6 +294,17 @@ def fit_extensions(prepared, config: StudyConfig, key, res: Results, progress: b
     res.add("relu-deep", spec, params, config.deep)
     res.add("relu-deep-multistep", spec, tuned, config.multistep)
     return out
+
+
+def fine_tune_relu(prepared, config: StudyConfig, recipe, relu_params, key, res: Results, progress: bool = False):
+    """``relu-net-ms``: the study's relu-net, its η heads K-step fine-tuned (the base and the one-step fit reused)."""
+    t0 = time.perf_counter()
+    tuned, report = multistep.fine_tune_relu(relu_params, prepared, config.relu_multistep, jax.random.fold_in(key, 9),
+                                             progress=progress)
+    seconds = time.perf_counter() - t0
+    res.add("relu-net-ms", models.get("relu-net-ms"), tuned, ReluMultistepRecipe(recipe, config.relu_multistep))
+    return {"config": dataclasses.asdict(config.relu_multistep), "seconds": seconds,
+            "kept": report.history[-1].get("kept"), "best_val_score": report.best_val, "history": report.history}
 
 
 def fly_models(prepared, config: StudyConfig, res: Results, seed: int, progress: bool = False):

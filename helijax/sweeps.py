@@ -21,7 +21,6 @@ import numpy as np
 from helijax import configs, evaluation, features, models, outputs, plots, rollout, training
 from helijax.configs import DeepConfig, MultistepConfig, RolloutConfig, StudyConfig
 from helijax.data import cache, pipeline
-from helijax.dynamics import F_NAMES
 from helijax.models import deep, linear, relu
 from helijax.training import multistep, relu_deep, relu_net
 from helijax.training.loop import TrainingDiverged
@@ -317,7 +316,7 @@ def depth_figures(result: dict, out_dir: str) -> dict:
 
 # ----------------------------------------------------------------------------- generality (unseen vehicles, less data)
 
-GENERALITY_MODELS = (*models.CLOSED_FORM, "relu-net", "relu-deep", "mlp")
+GENERALITY_MODELS = (*models.CLOSED_FORM, "relu-net", "relu-net-ms", "relu-deep", "mlp")
 
 
 def keep_training_parts(prepared, fraction: float, seed: int):
@@ -340,12 +339,20 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
     metrics, seconds, fitted = {}, {}, {}
     for i, name in enumerate(GENERALITY_MODELS):
         t0 = time.perf_counter()
-        params, _ = training.fit(name, prepared, cfgs.get(name, config.linear), jax.random.fold_in(key, i))
-        seconds[name] = time.perf_counter() - t0
+        if name == "relu-net-ms":  # this line's relu-net, fine-tuned: its time is the fit's plus the fine-tune's
+            params, _ = multistep.fine_tune_relu(fitted["relu-net"], prepared, config.relu_multistep,
+                                                 jax.random.fold_in(key, i))
+            seconds[name] = seconds["relu-net"] + time.perf_counter() - t0
+        else:
+            params, _ = training.fit(name, prepared, cfgs.get(name, config.linear), jax.random.fold_in(key, i))
+            seconds[name] = time.perf_counter() - t0
         fitted[name] = params
         metrics[name] = evaluation.evaluate_model(models.get(name), params, prepared, "test")
+        metrics[name]["rollout"] = evaluation.evaluate_model_rollouts(models.get(name), params, prepared, "test",
+                                                                      config.rollout)
     imp = evaluation.improvement_over(metrics)
-    mean_imp = {m: float(np.mean([imp[m][c] for c in F_NAMES])) for m in metrics}
+    means = evaluation.mean_improvement(metrics)
+    mean_imp = {m: means[m]["all_six"] for m in metrics}
     fz = {m: metrics[m]["rms"]["fv_z"] for m in ("linear-accel", "linear-lag", "quadratic-lag", "relu-net")}
     base = fitted["relu-net"]["base"]
     val = {"relu-net": models.one_step_rms(models.get("relu-net").predict_window, fitted["relu-net"],
@@ -356,7 +363,9 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
     quick = max((m for m in metrics if m != "mlp" and seconds[m] <= seconds["mlp"]), key=lambda m: mean_imp[m])
     return {"train_parts": prepared.splits["train"].parts.num_parts, "test_rms": {m: e["rms"] for m, e in
                                                                                    metrics.items()},
-            "improvement_pct": imp, "mean_improvement_pct": mean_imp, "fit_s": seconds,
+            "improvement_pct": imp, "mean_improvement_pct": mean_imp,
+            "mean_improvement_fv_pct": {m: means[m]["f_v"] for m in metrics}, "fit_s": seconds,
+            "rollout": {m: _rollout_summary(e["rollout"]) for m, e in metrics.items()},
             "ordering_holds": bool(fz["linear-accel"] > fz["linear-lag"] > fz["quadratic-lag"] > fz["relu-net"]),
             "relu_not_worse_than_base_on_val": bool(np.all(val["relu-net"] <= val["base"] * (1 + 1e-6))),
             "relu_base": base.model, "best": best,
@@ -365,19 +374,54 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
             "best_within_mlp_time_beats_mlp": bool(mean_imp[quick] > mean_imp["mlp"])}
 
 
+def _rollout_summary(block: dict) -> dict:
+    """A rollout block's RMS position, velocity and attitude error per horizon, and the fraction that left."""
+    return {"horizons": {h: {k: b[k] for k in ("position", "v", "attitude")} for h, b in block["horizons"].items()},
+            "left": block["divergence"]["fraction"], "num_rollouts": block["num_rollouts"]}
+
+
 def generality_table(lines: dict) -> list[str]:
-    """The robustness table: mean per-component test improvement over Linear Accel, per data set."""
+    """The robustness table: mean per-component test improvement over Linear Accel (all six / f_v only), per data
+    set; then every model's free-run errors (:func:`generality_rollout_table`)."""
     names = list(GENERALITY_MODELS)[1:]
-    out = ["| data set | train parts | " + " | ".join(names) + " | best helijax beats MLP | in no more time | "
+    out = ["Cells: mean improvement over Linear Accel on all six components / on f_v only (fit time).", "",
+           "| data set | train parts | " + " | ".join(names) + " | best helijax beats MLP | in no more time | "
            "best within the MLP's time beats it | ordering LA > LL > QL > ReLU (fv_z) | relu-net ≤ its base (val) |",
            "|---" * (len(names) + 7) + "|"]
     for label, r in lines.items():
-        cells = [f"{r['mean_improvement_pct'][m]:.1f} % ({r['fit_s'][m]:.0f} s)" for m in names]
+        fv = r.get("mean_improvement_fv_pct", {})
+        cells = [f"{r['mean_improvement_pct'][m]:.1f} / {_pct_cell(fv.get(m))} ({r['fit_s'][m]:.0f} s)"
+                 for m in names]
         yes = lambda b: "yes" if b else "**no**"  # noqa: E731
         out.append(f"| {label} | {r['train_parts']} | " + " | ".join(cells) + f" | {yes(r['best_beats_mlp'])} "
                    f"({r['best']}) | {yes(r['best_fit_s_within_mlp'])} | {yes(r['best_within_mlp_time_beats_mlp'])} "
                    f"({r['best_within_mlp_time']}) | {yes(r['ordering_holds'])} | "
                    f"{yes(r['relu_not_worse_than_base_on_val'])} |")
+    return out + ["", *generality_rollout_table(lines)]
+
+
+def _pct_cell(v) -> str:
+    return "–" if v is None else f"{v:.1f} %"
+
+
+def generality_rollout_table(lines: dict) -> list[str]:
+    """Every model of every data set in free runs: RMS position / velocity / attitude error h s after each test
+    start, and the fraction of rollouts that left the envelope, beside its one-step improvement."""
+    rolled = [r for r in lines.values() if "rollout" in r]
+    if not rolled:
+        return []
+    hs = list(next(iter(rolled[0]["rollout"].values()))["horizons"])
+    out = ["| data set | model | one-step vs LA, all six / f_v | "
+           + " | ".join(f"@{h} s: pos [m] / v [m/s] / att [°]" for h in hs) + " | left |",
+           "|---|---|" + "---:|" * (len(hs) + 2)]
+    for label, r in lines.items():
+        for m, ro in r.get("rollout", {}).items():
+            cells = [f"{r['mean_improvement_pct'][m]:.1f} / {_pct_cell(r['mean_improvement_fv_pct'][m])}"]
+            for h in hs:
+                b = ro["horizons"].get(h)
+                cells.append("–" if b is None else " / ".join(
+                    "–" if b[k] is None else f"{b[k]:.{d}f}" for k, d in (("position", 2), ("v", 2), ("attitude", 1))))
+            out.append(f"| {label} | {m} | " + " | ".join(cells) + f" | {100 * ro['left']:.1f} % |")
     return out
 
 

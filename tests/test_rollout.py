@@ -1,5 +1,6 @@
 """Tests of the multi-step rollout engine (helijax.rollout) and its scoring (helijax.evaluation)."""
 
+import dataclasses
 import functools
 import json
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from helijax import dynamics, evaluation, features, rollout
-from helijax.configs import RolloutConfig
+from helijax.configs import Envelope, RolloutConfig
 from helijax.data import pipeline, toy
 from helijax.data.dataset import Parts
 from helijax.data.toy import _accel
@@ -241,3 +242,73 @@ def test_replay_of_observed_f(zoh_split):
     assert err["v"].max() < 1.1 and err["w"].max() < 0.11 and err["attitude"].max() < 6.5
     assert err["w"][:, 1].max() < 5e-3  # one step: only the half-sample lag of f̃, O(dt²)
     assert err["v"].max() > 1e-2  # not trivially exact: f̃ is estimated, not the f that was applied
+
+
+# ----------------------------------------------------------------------------- analytic horizons (issue 21)
+# Level flight: the attitude stays the identity and ω = 0, f_v is driven by the sticks and trims gravity. A model
+# with a constant error a on fv_x then has |v̂ − v| = a t and |r̂ − r| = ½ a t² exactly (RK4 integrates a constant
+# acceleration exactly), and no attitude error.
+
+_AU = jnp.array([[0.0, 2.0, 0.0, 0.0], [2.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, -3.0]])
+
+
+def _level_f(u):
+    return jnp.concatenate([_AU @ u + jnp.array([0.0, 0.0, -dynamics.GRAVITY]), jnp.zeros(3)])
+
+
+def level_model(params, win):
+    """The level vehicle's true f from the window's newest sticks, plus ``params`` (a constant error)."""
+    return jax.vmap(_level_f)(win[:, -1, 7:11]) + params
+
+
+LEVEL_CFG = RolloutConfig(horizon_s=5.0, start_stride_s=2.5, report_horizons_s=(0.5, 1.0, 2.0, 5.0))
+
+
+@pytest.fixture(scope="module")
+def level_split():
+    rate, T, K = 50.0, 400, 5
+    dt = 1.0 / rate
+    t = np.arange(T) * dt
+    u_PT = jnp.asarray(np.stack([0.05 * np.sin(2 * np.pi * (0.3 + 0.2 * p) * t[:, None] + np.arange(4))
+                                 for p in range(2)]), jnp.float32)
+    s0 = dynamics.join_state(jnp.zeros(3), jnp.array([1.0, 0, 0, 0]), jnp.zeros(3), jnp.zeros(3))
+
+    def one(u_T):
+        y_T = features.control_features(u_T, dt)
+        return dynamics.integrate(lambda s, y, c: (_level_f(y[:4]), c), s0, y_T[:-1], dt)[0]
+
+    return pipeline.make_split(_parts_from_states(jax.vmap(one)(u_PT), u_PT, rate, [0, 1]), K)
+
+
+def test_rollout_horizons_analytic(level_split):
+    """Perfect model: ~0 at every horizon. A constant 0.4 m/s² error on fv_x: v error 0.4 h, position ½ 0.4 h²,
+    no attitude error, at h = 0.5, 1, 2 and 5 s; nothing leaves the envelope."""
+    names = level_split.parts.maneuver_names
+    exact = evaluation.rollout_metrics(rollout.rollout_parts(level_model, jnp.zeros(6), level_split, LEVEL_CFG),
+                                       names, LEVEL_CFG)
+    biased = evaluation.rollout_metrics(rollout.rollout_parts(level_model, jnp.array([0.4, 0, 0, 0, 0, 0]),
+                                                              level_split, LEVEL_CFG), names, LEVEL_CFG)
+    assert exact["num_rollouts"] == 2 * 2  # t0 = 5, 130 in each 400-sample part fit a 250-step rollout
+    assert set(biased["horizons"]) == {"0.5", "1", "2", "5"}
+    for h, b in biased["horizons"].items():
+        e, t = exact["horizons"][h], float(h)
+        assert e["position"] < 1e-3 and e["v"] < 1e-3 and e["attitude"] < 1e-3
+        np.testing.assert_allclose(b["v"], 0.4 * t, rtol=1e-3)
+        np.testing.assert_allclose(b["position"], 0.5 * 0.4 * t**2, rtol=1e-3)
+        assert b["attitude"] < 1e-3 and b["left"] == 0.0 and b["n"] == 4
+    assert biased["divergence"]["fraction"] == 0.0
+
+
+def test_envelope_fraction_counts(level_split):
+    """A 4 m/s² error against a 3 m/s speed limit: the level vehicle stays below 0.2 m/s, so every rollout is
+    inside at 0.5 s (|v̂| ≤ 2.2) and outside by 1 s (|v̂| ≥ 3.8): left 0 then 1, and the RMS drops out."""
+    cfg = dataclasses.replace(LEVEL_CFG, envelope=Envelope(max_speed=3.0, max_rate=20.0))
+    ro = rollout.rollout_parts(level_model, jnp.array([4.0, 0, 0, 0, 0, 0]), level_split, cfg)
+    assert np.abs(ro.true[..., 7:10]).max() < 0.2
+    m = evaluation.rollout_metrics(ro, level_split.parts.maneuver_names, cfg)
+    assert m["horizons"]["0.5"]["left"] == 0.0 and m["horizons"]["0.5"]["n"] == 4
+    for h in ("1", "2", "5"):
+        assert m["horizons"][h]["left"] == 1.0 and m["horizons"][h]["n"] == 0 and m["horizons"][h]["v"] is None
+    assert m["divergence"]["count"] == 4 and m["divergence"]["fraction"] == 1.0
+    # stopped between 0.5 s and 1 s: |v̂| crosses 3 m/s at t = 0.75 s
+    assert 0.7 <= m["divergence"]["median_time_s"] <= 0.8

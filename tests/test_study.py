@@ -28,8 +28,8 @@ def run_dir(tmp_path_factory, toy_dir):
 
 def test_reproduce_writes_report_metrics_and_figures(run_dir):
     metrics = json.load(open(os.path.join(run_dir, "metrics.json")))
-    expected = {"linear-accel", "linear-lag", "quadratic-lag", "linear-lag-states", "relu-net", "relu-deep",
-                "relu-deep-multistep", "mlp"}
+    expected = {"linear-accel", "linear-lag", "quadratic-lag", "linear-lag-states", "relu-net", "relu-net-ms",
+                "relu-deep", "relu-deep-multistep", "mlp"}
     assert set(metrics) == expected
     for name, entry in metrics.items():
         assert entry["split"] == "test" and entry["n_examples"] > 0
@@ -48,6 +48,20 @@ def test_reproduce_writes_report_metrics_and_figures(run_dir):
     la = metrics["linear-accel"]["rms"]["fv_z"]
     assert f"| Linear Acceleration, up-down (fv_z) test RMS [m/s²] | {la:.2f} | 6.62 |" in report
     assert "## Wall time per stage" in report and "multi-step rollouts" in report
+    # the headline's side-by-side table: every model, one step (all six and f_v alone) and free run
+    assert "vs Linear Accel, f_v | @0.5 s: pos [m] / v [m/s] / att [°] | @1 s: pos" in report
+    assert all(f"| {study.report.NAMES[m]} |" in report for m in expected)
+    mean = metrics["relu-net"]["mean_improvement_pct"]
+    assert mean["all_six"] == pytest.approx(np.mean([metrics["relu-net"]["improvement_pct"][c] for c in
+                                                     ("fv_x", "fv_y", "fv_z", "fw_x", "fw_y", "fw_z")]))
+    assert "relu-net K-step fine-tune (K = 3 -> 5)" in summary["stage_seconds"]
+    # the fine-tune never saves a model worse on validation rollouts than its one-step start
+    ms = summary["extensions"]["relu-net-ms"]
+    assert ms["best_val_score"][0] <= 1.0 and ms["kept"]
+    spec, tuned, _ = runs.load_run(os.path.join(run_dir, "runs", "relu-net-ms"))
+    _, start, _ = runs.load_run(os.path.join(run_dir, "runs", "relu-net"))
+    assert spec.name == "relu-net-ms"
+    np.testing.assert_array_equal(np.asarray(tuned["base"].coef), np.asarray(start["base"].coef))
     # every model is a loadable run that predicts what the report scored
     assert set(summary["runs"]) == expected
     spec, params, meta = runs.load_run(os.path.join(run_dir, "runs", "relu-net"))
@@ -98,11 +112,14 @@ def test_generality_table_on_tiny(tmp_path, toy_dir):
     assert lines["n9, half"]["train_parts"] < lines["n9, all"]["train_parts"]
     for line in lines.values():
         assert set(line["mean_improvement_pct"]) == set(sweeps.GENERALITY_MODELS)
+        assert set(line["rollout"]) == set(sweeps.GENERALITY_MODELS)
+        assert set(line["rollout"]["relu-net-ms"]["horizons"]) == {"0.5", "1"}
+        assert line["mean_improvement_fv_pct"]["linear-accel"] == 0.0
         assert line["mean_improvement_pct"]["linear-accel"] == 0.0
         assert line["relu_not_worse_than_base_on_val"]  # step 0 competes: never worse than its own base
         quick = line["best_within_mlp_time"]
         assert quick != "mlp" and line["fit_s"][quick] <= line["fit_s"]["mlp"]
-    assert "best helijax beats MLP" in result["table"]
+    assert "best helijax beats MLP" in result["table"] and "| n9, all | relu-net-ms | " in result["table"]
     assert os.path.isfile(os.path.join(tmp_path, "generality-tiny-seed0", "generality.md"))
 
 

@@ -14,7 +14,7 @@ import json
 import os
 import sys
 
-from helijax import evaluation, outputs, runs
+from helijax import evaluation, outputs, report, runs
 from helijax.commands.common import prepare_data
 from helijax.errors import HelijaxError
 
@@ -27,12 +27,23 @@ def register(sub):
     p.add_argument("--out", default=None, help="also write all runs side by side to OUT/metrics.{json,md}")
     p.add_argument("--overwrite", action="store_true", help="replace an existing comparison at --out")
     p.add_argument("--allow-other-data", action="store_true", help="evaluate on data other than the fit's")
+    p.add_argument("--no-rollouts", action="store_true", help="one-step scores only (no free-run rollouts)")
     p.set_defaults(run=run)
 
 
 def _write(directory, metrics: dict) -> None:
     evaluation.write_metrics(os.path.join(directory, "metrics.json"), metrics)
-    outputs.write_text_atomic(os.path.join(directory, "metrics.md"), evaluation.markdown_table(metrics))
+    outputs.write_text_atomic(os.path.join(directory, "metrics.md"), evaluation.markdown_table(metrics)
+                              + scores_markdown(metrics))
+
+
+def scores_markdown(metrics: dict) -> str:
+    """One step and free run side by side, and the rollout table, when the entries have rollouts."""
+    if not any("rollout" in e for e in metrics.values()):
+        return ""
+    split = next(iter(metrics.values()))["split"]
+    return "\n".join(["", f"## One step and free run, {split} split", "", *report.scoreboard(metrics), "",
+                      f"## Rollouts, {split} split", "", *report.rollout_table(metrics)]) + "\n"
 
 
 def load_checked(run_dirs, data_dir, allow_other_data: bool) -> list:
@@ -65,7 +76,10 @@ def run(args):
     loaded = load_checked(args.runs, args.data, args.allow_other_data)
     combined, per_run, cache = {}, [], {}
     for run_dir, spec, params, meta in loaded:
-        entry = evaluation.evaluate_model(spec, params, prepared_for(meta, args.data, cache), args.split)
+        prepared = prepared_for(meta, args.data, cache)
+        entry = evaluation.evaluate_model(spec, params, prepared, args.split)
+        if not args.no_rollouts:
+            entry["rollout"] = evaluation.evaluate_model_rollouts(spec, params, prepared, args.split)
         for warning in (meta.get("fit") or {}).get("warnings", []):
             if "over-fitted" in warning:
                 print(f"helijax evaluate: warning: {run_dir}: {warning} (at fit time)", file=sys.stderr)
@@ -75,8 +89,7 @@ def run(args):
         per_run.append((run_dir, name, entry))
     for run_dir, name, entry in per_run:
         _write(run_dir, {name: entry})
-        rms = entry["rms"]
-        print(f"{run_dir}: {name} {args.split} RMS fv_z {rms['fv_z']:.4g}, overall {rms['overall']:.4g}")
+        print(f"{run_dir}: {name} {args.split} {evaluation.score_line(entry)}")
     if args.out:
         with outputs.staged(args.out, "comparison", overwrite=args.overwrite) as tmp:
             _write(tmp, evaluation.with_improvement(combined))

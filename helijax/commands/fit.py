@@ -24,7 +24,8 @@ from helijax import configs, evaluation, models, outputs, runs, training
 from helijax.commands.common import nonnegative_float, nonnegative_int, positive_float, positive_int, prepare_data
 from helijax.errors import HelijaxError
 
-RELU = ("relu-net",)
+RELU = ("relu-net", "relu-net-ms")
+MS = ("relu-net-ms",)
 DEEP = ("relu-deep",)
 MLP = ("mlp",)
 CLOSED = models.CLOSED_FORM
@@ -72,6 +73,14 @@ OPTIONS = {
     "--deep-training": ("deep_training", dict(choices=configs.DEEP_TRAINING, help="block (QL frozen) or joint"),
                         DEEP, "training"),
     "--deep-steps": ("deep_steps", dict(type=positive_int, help="AdamW steps"), DEEP, "steps"),
+    "--ms-curriculum": ("ms_curriculum", dict(type=layer_sizes, help="K_r of each fine-tune stage, samples per "
+                                              "training rollout, e.g. 5,10,25"), MS, "multistep.curriculum"),
+    "--ms-steps": ("ms_steps", dict(type=positive_int, help="Adam steps of each fine-tune stage"), MS,
+                   "multistep.steps"),
+    "--ms-batch-size": ("ms_batch_size", dict(type=positive_int, help="rollouts per fine-tune step"), MS,
+                        "multistep.batch_size"),
+    "--ms-learning-rate": ("ms_learning_rate", dict(type=positive_float, help="fine-tune Adam step size (η in "
+                                                    "standardised units)"), MS, "multistep.learning_rate"),
     "--mlp-hidden": ("mlp_hidden", dict(type=layer_sizes, help="hidden layer sizes, e.g. 256,256"), MLP, "hidden"),
     "--mlp-steps": ("mlp_steps", dict(type=positive_int, help="AdamW steps at most (early stopping)"), MLP, "steps"),
     "--mlp-weight-decay": ("mlp_weight_decay", dict(type=nonnegative_float, help="decoupled weight decay"), MLP,
@@ -121,6 +130,7 @@ def config_from_args(model: str, args):
     models.get(model)
     given = given_options(args, model)
     fields = {OPTIONS[f][3]: v for f, v in given.items() if OPTIONS[f][3] is not None}
+    ms_fields = {k.split(".", 1)[1]: fields.pop(k) for k in list(fields) if k.startswith("multistep.")}
     if model in CLOSED:
         return dataclasses.replace(configs.LinearConfig(), **fields).validate()
     if model in DEEP:
@@ -136,7 +146,10 @@ def config_from_args(model: str, args):
     if every is not None:
         chunk = min(recipe.chunk, every)
         fields.update(checkpoint_every=every, chunk=chunk, eval_every=max(chunk, recipe.eval_every // chunk * chunk))
-    return configs.relu_recipe(recipe.name, **fields).validate()
+    recipe = configs.relu_recipe(recipe.name, **fields).validate()
+    if model in MS:
+        return configs.ReluMultistepRecipe(recipe, configs.relu_multistep(**ms_fields)).validate()
+    return recipe
 
 
 def _workdir(args) -> tuple[str, str | None]:
@@ -182,6 +195,20 @@ def generalisation(name: str, params, prepared) -> dict:
     return out
 
 
+def validation_scores(name: str, params, prepared) -> dict | None:
+    """The fitted model on the validation split, one step and in free runs (:data:`helijax.configs.ROLLOUT`)."""
+    val = prepared.splits.get("val")
+    if val is None or val.num_examples == 0:
+        return None
+    spec = models.get(name)
+    entry = evaluation.evaluate_model(spec, params, prepared, "val")
+    try:
+        entry["rollout"] = evaluation.evaluate_model_rollouts(spec, params, prepared, "val")
+    except HelijaxError as err:  # parts too short for the rollout horizon: the fit stands, without free-run scores
+        print(f"helijax fit: warning: no validation rollouts ({err})", file=sys.stderr)
+    return entry
+
+
 def run(args):
     config = config_from_args(args.model, args)
     existed = os.path.isdir(args.out)
@@ -202,10 +229,11 @@ def run(args):
         if gap.get("warning"):
             warnings.append(gap["warning"])
             print(f"helijax fit: warning: {gap['warning']}", file=sys.stderr)
+        val_scores = validation_scores(args.model, params, prepared)
         fit = {"seconds": seconds, "n_train_examples": prepared.splits["train"].num_examples,
                "dropped_parts": prepared.dropped_parts, "best_val": report.best_val, "best_step": report.best_step,
                "resumed_from": report.resumed_from, "train_rms": gap.get("train"), "val_rms": gap.get("val"),
-               "warnings": warnings}
+               "warnings": warnings, "val_rollout": (val_scores or {}).get("rollout")}
         runs.save_run(workdir, args.model, params, prepared, config=report.config,
                       data={"path": os.path.abspath(args.data), "sha256": digest}, fit=fit)
         if staged is not None:
@@ -217,4 +245,6 @@ def run(args):
             shutil.rmtree(created)  # only our own run.json: nothing to resume, and the user's rerun is not refused
         raise
     print(f"fitted {args.model} on {fit['n_train_examples']} examples -> {args.out}")
+    if val_scores:
+        print(f"validation: {evaluation.score_line(val_scores)}")
     return 0

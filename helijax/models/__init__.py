@@ -39,6 +39,7 @@ _ENTRIES = {
     "quadratic-lag": "helijax.models.linear:QUADRATIC_LAG",
     "linear-lag-states": "helijax.models.linear:LINEAR_LAG_STATES",
     "relu-net": "helijax.models.relu:RELU_NET",
+    "relu-net-ms": "helijax.models.relu_ms:RELU_NET_MS",
     "relu-deep": "helijax.models.deep:RELU_DEEP",
     "mlp": "helijax.models.mlp:MLP",
 }

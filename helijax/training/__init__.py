@@ -4,7 +4,8 @@
                                   checkpoint_dir="run/checkpoints", resume=False)
 
 Trainers: :mod:`.relu_net` (the paper's six heads), :mod:`.relu_deep`,
-:mod:`.multistep` (K-step fine-tune of relu-deep). All share :mod:`.loop`,
+:mod:`.multistep` (K-step fine-tunes of relu-deep and relu-net; ``relu-net-ms`` is relu-net fitted, then
+fine-tuned). All share :mod:`.loop`,
 :mod:`.optim` and :mod:`.checkpoints`.
 """
 
@@ -15,15 +16,16 @@ import dataclasses
 import jax
 
 from helijax import models
-from helijax.configs import DeepConfig, LinearConfig, MLPConfig, fast_recipe
+from helijax.configs import DeepConfig, LinearConfig, MLPConfig, ReluMultistepRecipe, fast_recipe
 from helijax.data import pipeline
 from helijax.errors import HelijaxError
 from helijax.models import linear
-from helijax.training import mlp, relu_deep, relu_net
+from helijax.training import mlp, multistep, relu_deep, relu_net
 from helijax.training.checkpoints import Checkpoints
 from helijax.training.relu_net import FitReport
 
-DEFAULT_CONFIGS = {"relu-net": fast_recipe, "relu-deep": DeepConfig, "mlp": MLPConfig}
+DEFAULT_CONFIGS = {"relu-net": fast_recipe, "relu-net-ms": ReluMultistepRecipe, "relu-deep": DeepConfig,
+                   "mlp": MLPConfig}
 
 
 def default_config(name: str):
@@ -59,7 +61,7 @@ def fit(name: str, prepared, config=None, key=None, *, checkpoint_dir=None, resu
     if checkpoint_dir is not None:
         checkpoints = Checkpoints(checkpoint_dir, run_identity(name, prepared, config),
                                   max_to_keep=config.max_to_keep, resume=resume)
-    fitters = {"relu-net": relu_net.fit, "relu-deep": relu_deep.fit, "mlp": mlp.fit}
+    fitters = {"relu-net": relu_net.fit, "relu-net-ms": fit_relu_ms, "relu-deep": relu_deep.fit, "mlp": mlp.fit}
     if name not in fitters:
         raise HelijaxError(f"no trainer for model '{name}'")
     try:
@@ -67,3 +69,17 @@ def fit(name: str, prepared, config=None, key=None, *, checkpoint_dir=None, resu
     finally:
         if checkpoints is not None:
             checkpoints.close()
+
+
+def fit_relu_ms(prepared, config: ReluMultistepRecipe, key, *, checkpoints=None, progress=False):
+    """``relu-net-ms``: relu-net one step ahead (checkpointed, resumable), then the K-step fine-tune of its η.
+
+    ``-> (params, FitReport)``; the report is the fine-tune's, its history led by the one-step fit's best
+    validation RMS.
+    """
+    k_fit, k_tune = jax.random.split(key)
+    params, one_step = relu_net.fit(prepared, config.recipe, k_fit, checkpoints=checkpoints, progress=progress)
+    tuned, report = multistep.fine_tune_relu(params, prepared, config.multistep, k_tune, progress=progress)
+    report.config = config
+    report.history.insert(0, {"one_step_best_val": one_step.best_val, "one_step_best_step": one_step.best_step})
+    return tuned, report

@@ -1,0 +1,117 @@
+"""Tests of relu-net's K-step fine-tune (helijax.training.multistep, the relu-net section)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from helijax import features
+from helijax.configs import MultistepConfig, tiny_recipe
+from helijax.data import pipeline
+from helijax.models import relu
+from helijax.training import multistep, relu_net
+
+
+@pytest.fixture(scope="module")
+def setup(toy_parts):
+    """Toy at 100 Hz, K = 10, a short relu-net fit (N = 16) and its fine-tune's fixed parts."""
+    prep = pipeline.prepare(toy_parts, rate_hz=100.0, horizon_s=0.1, seed=0)
+    params, _ = relu_net.fit(prep, tiny_recipe(hidden_units=16, steps=100, chunk=50, eval_every=50,
+                                               checkpoint_every=50), jax.random.PRNGKey(0), progress=False)
+    norm = multistep.relu_norm(params, prep)
+    split = prep.splits["train"]
+    data = multistep.train_data(split)
+    starts = multistep.sample_starts(data, jax.random.PRNGKey(2), 8, prep.num_lags, 20)
+    fixed = {"base": params["base"], "norm": norm}
+    return prep, params, norm, fixed, data, starts, multistep.scales(split)
+
+
+def test_unit_heads_round_trip(setup):
+    """Trainable heads (inputs (p − m)·s, outputs in σ) fold back to the same raw-p heads."""
+    _, params, norm, *_ = setup
+    back = multistep.from_unit_heads(multistep.to_unit_heads(params["heads"], norm), norm)
+    for k in relu.HEAD_KEYS:
+        np.testing.assert_allclose(np.asarray(back[k]), np.asarray(params["heads"][k]), rtol=1e-4, atol=1e-5)
+
+
+def _batch(setup, num_steps):
+    prep, _, _, _, data, starts, _ = setup
+    return multistep.cut_batch(data, starts, prep.num_lags, num_steps)
+
+
+def test_k1_loss_equals_one_step_loss(setup):
+    """K_r = 1: relu-net's K-step loss is Eq. 2's σ-scaled one-step loss on the logged windows (any λ)."""
+    prep, params, norm, fixed, data, starts, x_std = setup
+    tp = multistep.to_unit_heads(params["heads"], norm)
+    win = features.window(data["xy"], starts, prep.num_lags)
+    f = features.at_index(data["f"], starts)
+    one = multistep.one_step_loss(relu.predict_window, params, win, f, norm["f_std"])
+    assert float(one) > 1e-3  # a real, non-trivial loss
+    for lam in (0.0, 3.0):
+        k1 = multistep.relu_rollout_loss(tp, fixed, _batch(setup, 1), 0.01, x_std, lam)
+        np.testing.assert_allclose(float(k1), float(one), rtol=1e-5)
+
+
+def test_gradient_matches_autodiff_of_the_plain_model(setup):
+    """The hand-routed gradient (W's as one matmul after the scan, ε trick) equals jax.grad of relu-net's own
+    predict_window rolled out by the relu-deep rollout loss, in fp32."""
+    prep, params, norm, fixed, data, starts, x_std = setup
+    batch = _batch(setup, 12)
+    tp = multistep.to_unit_heads(params["heads"], norm)
+    loss, g = multistep.relu_loss_grads(tp, fixed, batch, 0.01, x_std, 0.5)
+
+    def plain(tp):
+        full = dict(params, heads=multistep.from_unit_heads(tp, norm))
+        return multistep.rollout_loss(relu.predict_window, full, *batch, 0.01, norm["f_std"], x_std, 0.5)
+
+    want_loss, want = jax.value_and_grad(plain)(tp)
+    np.testing.assert_allclose(float(loss), float(want_loss), rtol=1e-5)
+    for k in tp:
+        scale = float(jnp.max(jnp.abs(want[k])))
+        assert scale > 0, k
+        np.testing.assert_allclose(np.asarray(g[k]), np.asarray(want[k]), atol=2e-4 * scale, err_msg=k)
+
+
+def _validation(setup, cfg):
+    prep, params, norm, fixed, *_ = setup
+    return multistep.ReluValidation(prep.splits["val"], fixed, cfg, multistep.to_unit_heads(params["heads"], norm))
+
+
+CFG = MultistepConfig(curriculum=(3, 6), steps=40, batch_size=8, learning_rate=1e-3, chunk_steps=20,
+                      val_horizons_s=(0.2, 0.5))
+
+
+def test_fine_tune_never_saves_worse_than_its_start_on_validation_rollouts(setup):
+    """A learning rate that wrecks the heads: every stage's candidates score worse than the start, so the saved
+    model is the one-step start itself (its validation rollout score is 1, the start's)."""
+    prep, params, norm, *_ = setup
+    wreck = dataclasses.replace(CFG, learning_rate=3.0, clip_norm=1e9)
+    tuned, report = multistep.fine_tune_relu(params, prep, wreck, jax.random.PRNGKey(4))
+    val = _validation(setup, wreck)
+    roll, _ = val.parts(multistep.to_unit_heads(tuned["heads"], norm))
+    assert roll <= 1.0 + 1e-9, report.history
+    trained = [h for h in report.history if "train_loss" in h]
+    assert trained or any("diverged" in h for h in report.history)  # it did train (or blew up trying)
+
+
+def test_validation_score_is_one_at_the_start_and_worse_for_a_perturbed_model(setup):
+    """The selection score is normalised by the start (1.0) and rises for heads pushed off their fit."""
+    prep, params, norm, *_ = setup
+    val = _validation(setup, CFG)
+    tp = multistep.to_unit_heads(params["heads"], norm)
+    np.testing.assert_allclose(val.score(tp), 1.0, rtol=1e-9)
+    bad = dict(tp, b_H=tp["b_H"] + 3.0)  # a 3 σ offset on every component
+    roll, one = val.parts(bad)
+    assert roll > 1.0 and one > 1.0
+
+
+def test_fine_tune_runs_the_curriculum_and_keeps_the_base(setup):
+    """Two stages (K_r = 3, then 6) train; the base of Eq. 6 is untouched and the model stays finite."""
+    prep, params, *_ = setup
+    tuned, report = multistep.fine_tune_relu(params, prep, CFG, jax.random.PRNGKey(5))
+    stages = sorted({h["rollout_steps"] for h in report.history if "train_loss" in h})
+    assert stages == [3, 6]
+    np.testing.assert_array_equal(np.asarray(tuned["base"].coef), np.asarray(params["base"].coef))
+    assert all(bool(jnp.all(jnp.isfinite(v))) for v in tuned["heads"].values())
