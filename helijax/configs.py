@@ -632,7 +632,7 @@ def tiny() -> StudyConfig:
         deep=tiny_deep(),
         mlp=tiny_mlp(),
         multistep=dataclasses.replace(MultistepConfig(), rollout_steps=5, steps=100, batch_size=16, chunk_steps=50),
-        relu_multistep=relu_multistep(curriculum=(3, 5), steps=20, batch_size=8, chunk_steps=10,
+        relu_multistep=relu_multistep(curriculum=(5,), steps=20, batch_size=8, chunk_steps=10,
                                       val_horizons_s=(0.5, 1.0), val_one_step_examples=1024),
         rollout=RolloutConfig(horizon_s=1.0, report_horizons_s=(0.5, 1.0)),
         depth_sweep=DepthSweep(depths=(0, 2), width=32, steps=200, batch_size=64, multistep_steps=(10,),

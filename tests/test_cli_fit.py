@@ -63,6 +63,29 @@ def test_evaluate_writes_metrics_matching_the_library(runs, data_dir, tmp_path, 
         100 * (1 - both["linear-lag"]["rms"]["fv_z"] / both["linear-accel"]["rms"]["fv_z"]))
     assert "| **all** |" in (tmp_path / "metrics.md").read_text()
     assert (runs["linear-lag"] / "metrics.md").is_file()
+    assert "rollout" not in entry  # the toy's 4 s parts hold no 5 s free run: said, and scored one step only
+    assert "no rollouts" in capsys.readouterr().err
+
+
+def test_evaluate_scores_free_runs_beside_one_step(runs, data_dir, tmp_path, capsys):
+    """With rollouts that fit the toy's parts, every entry gets its free-run block, the same as the library's,
+    and metrics.md shows one step (all six, f_v alone) and free run side by side."""
+    rc = main(["evaluate", str(runs["linear-accel"]), str(runs["linear-lag"]), "--data", str(data_dir),
+               "--out", str(tmp_path), "--rollout-seconds", "1"])
+    assert rc == 0
+    both = json.loads((tmp_path / "metrics.json").read_text())
+    ro = both["linear-lag"]["rollout"]
+    assert set(ro["horizons"]) == {"0.5", "1"} and ro["num_rollouts"] > 0
+    from helijax.commands.rollout import rollout_config
+
+    spec, params, _ = run_files.load_run(runs["linear-lag"])
+    want = evaluation.evaluate_model_rollouts(spec, params, prepare_data(data_dir, 50.0, 0.5, 0), "test",
+                                              rollout_config(1.0))
+    assert ro["horizons"]["1"]["attitude"] == pytest.approx(want["horizons"]["1"]["attitude"], rel=1e-6)
+    assert both["linear-accel"]["mean_improvement_pct"] == {"all_six": 0.0, "f_v": 0.0}
+    md = (tmp_path / "metrics.md").read_text()
+    assert "vs Linear Accel, f_v | @0.5 s: pos [m] / v [m/s] / att [°] | @1 s:" in md
+    assert "free run pos / v / att at 0.5 s" in capsys.readouterr().out
 
 
 def _error(argv, capsys):

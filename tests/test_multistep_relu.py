@@ -87,7 +87,7 @@ def test_fine_tune_never_saves_worse_than_its_start_on_validation_rollouts(setup
     """A learning rate that wrecks the heads: every stage's candidates score worse than the start, so the saved
     model is the one-step start itself (its validation rollout score is 1, the start's)."""
     prep, params, norm, *_ = setup
-    wreck = dataclasses.replace(CFG, learning_rate=3.0, clip_norm=1e9)
+    wreck = dataclasses.replace(CFG, curriculum=(3,), learning_rate=3.0, clip_norm=1e9)
     tuned, report = multistep.fine_tune_relu(params, prep, wreck, jax.random.PRNGKey(4))
     val = _validation(setup, wreck)
     roll, _ = val.parts(multistep.to_unit_heads(tuned["heads"], norm))
@@ -115,3 +115,22 @@ def test_fine_tune_runs_the_curriculum_and_keeps_the_base(setup):
     assert stages == [3, 6]
     np.testing.assert_array_equal(np.asarray(tuned["base"].coef), np.asarray(params["base"].coef))
     assert all(bool(jnp.all(jnp.isfinite(v))) for v in tuned["heads"].values())
+
+
+def test_registry_entry_and_cli_flags():
+    """``relu-net-ms`` is relu-net's model under its own name and config; its fine-tune flags reach the config and
+    are refused for relu-net."""
+    from helijax import cli, configs, models
+    from helijax.commands import fit
+    from helijax.errors import HelijaxError
+
+    spec = models.get("relu-net-ms")
+    assert spec.predict_window is relu.predict_window and spec.config_class is configs.ReluMultistepRecipe
+    args = cli.build_parser().parse_args(["fit", "relu-net-ms", "--data", "d", "--out", "run", "--hidden-units",
+                                          "64", "--ms-curriculum", "5,10", "--ms-steps", "30"])
+    cfg = fit.config_from_args("relu-net-ms", args)
+    assert (cfg.recipe.name, cfg.recipe.hidden_units) == ("fast", 64)
+    assert (cfg.multistep.curriculum, cfg.multistep.steps, cfg.multistep.matmul_dtype) == ((5, 10), 30, "bfloat16")
+    args = cli.build_parser().parse_args(["fit", "relu-net", "--data", "d", "--out", "run", "--ms-steps", "30"])
+    with pytest.raises(HelijaxError, match="--ms-steps does not apply to relu-net"):
+        fit.config_from_args("relu-net", args)

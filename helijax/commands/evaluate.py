@@ -14,8 +14,8 @@ import json
 import os
 import sys
 
-from helijax import evaluation, outputs, report, runs
-from helijax.commands.common import prepare_data
+from helijax import configs, evaluation, outputs, report, runs
+from helijax.commands.common import positive_float, prepare_data
 from helijax.errors import HelijaxError
 
 
@@ -28,6 +28,8 @@ def register(sub):
     p.add_argument("--overwrite", action="store_true", help="replace an existing comparison at --out")
     p.add_argument("--allow-other-data", action="store_true", help="evaluate on data other than the fit's")
     p.add_argument("--no-rollouts", action="store_true", help="one-step scores only (no free-run rollouts)")
+    p.add_argument("--rollout-seconds", type=positive_float, default=configs.ROLLOUT.horizon_s,
+                   help=f"free-run length in s (default {configs.ROLLOUT.horizon_s:g}; horizons past it are dropped)")
     p.set_defaults(run=run)
 
 
@@ -70,6 +72,18 @@ def prepared_for(meta: dict, data_dir, cache: dict):
     return cache[key]
 
 
+def _add_rollouts(entry: dict, spec, params, prepared, args, run_dir) -> None:
+    """The entry's free-run block; a split with no part long enough is said on stderr and scored one step only."""
+    from helijax.commands.rollout import rollout_config
+
+    try:
+        entry["rollout"] = evaluation.evaluate_model_rollouts(spec, params, prepared, args.split,
+                                                              rollout_config(args.rollout_seconds))
+    except HelijaxError as err:
+        print(f"helijax evaluate: warning: {run_dir}: no rollouts ({err}); try a shorter --rollout-seconds",
+              file=sys.stderr)
+
+
 def run(args):
     if args.out:
         outputs.check_target(args.out, "comparison", overwrite=args.overwrite)
@@ -79,7 +93,7 @@ def run(args):
         prepared = prepared_for(meta, args.data, cache)
         entry = evaluation.evaluate_model(spec, params, prepared, args.split)
         if not args.no_rollouts:
-            entry["rollout"] = evaluation.evaluate_model_rollouts(spec, params, prepared, args.split)
+            _add_rollouts(entry, spec, params, prepared, args, run_dir)
         for warning in (meta.get("fit") or {}).get("warnings", []):
             if "over-fitted" in warning:
                 print(f"helijax evaluate: warning: {run_dir}: {warning} (at fit time)", file=sys.stderr)
