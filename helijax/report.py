@@ -291,6 +291,20 @@ def _scoreboard_section(metrics: dict) -> list[str]:
             *scoreboard(metrics), "", *rollout_goal(metrics), ""]
 
 
+def fine_tune_lines(summary: dict) -> list[str]:
+    """What relu-net's K-step fine-tune did: its stages, wall time, validation score and which model was kept."""
+    ms = (summary.get("extensions") or {}).get("relu-net-ms")
+    if not ms:
+        return []
+    cfg = ms["config"]
+    ks = " → ".join(str(k) for k in (cfg["curriculum"] or [cfg["rollout_steps"]]))
+    score = ms["best_val_score"][0] if ms.get("best_val_score") else None
+    return [f"- {NAMES['relu-net-ms']}: the relu-net above, its η heads trained through their own rollouts "
+            f"(K_r = {ks} samples, {cfg['steps']} Adam steps of {cfg['batch_size']} rollouts each, learning rate "
+            f"{cfg['learning_rate']:g}), {ms['seconds']:.0f} s. Validation score (rollouts and one step, each over "
+            f"the one-step start's; the start scores 1): {_f(score, 3)}; saved: {ms['kept']}."]
+
+
 def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
     """Write ``run_dir/report.md`` from the run's metrics and study summary; returns its path."""
     paper = PAPER_NUMBERS
@@ -356,7 +370,7 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
         lines += ["## Beyond the paper: multi-step rollouts (test split)", "",
                   "RMS state error h seconds after each start, over rollouts still inside the envelope; "
                   "a rollout that leaves it is stopped and counted as diverged.", "", *roll, "",
-                  *base_lines(metrics, summary.get("relu_base")), ""]
+                  *base_lines(metrics, summary.get("relu_base")), *fine_tune_lines(summary), ""]
         lines += [f"![rollout {q}]({figs[k]})" for q, k in (("v", "rollout_v"), ("attitude", "rollout_attitude"))
                   if k in figs]
         lines.append("")

@@ -8,20 +8,23 @@ import numpy as np
 import pytest
 
 from helijax import features
-from helijax.configs import MultistepConfig, tiny_recipe
+from helijax.configs import MultistepConfig
 from helijax.data import pipeline
-from helijax.models import relu
-from helijax.training import multistep, relu_net
+from helijax.models import linear, relu
+from helijax.training import multistep
 
 
 @pytest.fixture(scope="module")
 def setup(toy_parts):
-    """Toy at 100 Hz, K = 10, a short relu-net fit (N = 16) and its fine-tune's fixed parts."""
+    """Toy at 100 Hz, K = 10, a relu-net (N = 16: Quadratic Lag + exemplar heads with a random, non-zero output
+    layer, no training needed) and its fine-tune's fixed parts."""
     prep = pipeline.prepare(toy_parts, rate_hz=100.0, horizon_s=0.1, seed=0)
-    params, _ = relu_net.fit(prep, tiny_recipe(hidden_units=16, steps=100, chunk=50, eval_every=50,
-                                               checkpoint_every=50), jax.random.PRNGKey(0), progress=False)
-    norm = multistep.relu_norm(params, prep)
     split = prep.splits["train"]
+    windows = features.flat_window(split.xy, split.index[:: max(1, split.num_examples // 2000)], split.num_lags)
+    heads = relu.init_exemplar(jax.random.PRNGKey(0), windows, 16, unit_gain=True)
+    heads = dict(heads, w=0.05 * jax.random.normal(jax.random.PRNGKey(1), heads["w"].shape))
+    params = {"base": linear.fit(prep, model="quadratic-lag"), "heads": heads}
+    norm = multistep.relu_norm(params, prep)
     data = multistep.train_data(split)
     starts = multistep.sample_starts(data, jax.random.PRNGKey(2), 8, prep.num_lags, 20)
     fixed = {"base": params["base"], "norm": norm}
