@@ -334,6 +334,12 @@ def score_line(entry: dict) -> str:
     return text
 
 
+def rollout_config(seconds: float, base: RolloutConfig = ROLLOUT) -> RolloutConfig:
+    """``base``'s rollout settings, shortened or lengthened to ``seconds`` (horizons past it are dropped)."""
+    horizons = tuple(h for h in base.report_horizons_s if h < seconds) + (seconds,)
+    return dataclasses.replace(base, horizon_s=seconds, report_horizons_s=horizons)
+
+
 def rollout_config_json(config: RolloutConfig) -> dict:
     d = dataclasses.asdict(config)
     d["report_horizons_s"] = list(config.report_horizons_s)

@@ -76,11 +76,9 @@ def test_evaluate_scores_free_runs_beside_one_step(runs, data_dir, tmp_path, cap
     both = json.loads((tmp_path / "metrics.json").read_text())
     ro = both["linear-lag"]["rollout"]
     assert set(ro["horizons"]) == {"0.5", "1"} and ro["num_rollouts"] > 0
-    from helijax.commands.rollout import rollout_config
-
     spec, params, _ = run_files.load_run(runs["linear-lag"])
     want = evaluation.evaluate_model_rollouts(spec, params, prepare_data(data_dir, 50.0, 0.5, 0), "test",
-                                              rollout_config(1.0))
+                                              evaluation.rollout_config(1.0))
     assert ro["horizons"]["1"]["attitude"] == pytest.approx(want["horizons"]["1"]["attitude"], rel=1e-6)
     assert both["linear-accel"]["mean_improvement_pct"] == {"all_six": 0.0, "f_v": 0.0}
     md = (tmp_path / "metrics.md").read_text()

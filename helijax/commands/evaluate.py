@@ -74,11 +74,9 @@ def prepared_for(meta: dict, data_dir, cache: dict):
 
 def _add_rollouts(entry: dict, spec, params, prepared, args, run_dir) -> None:
     """The entry's free-run block; a split with no part long enough is said on stderr and scored one step only."""
-    from helijax.commands.rollout import rollout_config
-
     try:
         entry["rollout"] = evaluation.evaluate_model_rollouts(spec, params, prepared, args.split,
-                                                              rollout_config(args.rollout_seconds))
+                                                              evaluation.rollout_config(args.rollout_seconds))
     except HelijaxError as err:
         print(f"helijax evaluate: warning: {run_dir}: no rollouts ({err}); try a shorter --rollout-seconds",
               file=sys.stderr)

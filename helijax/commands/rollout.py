@@ -9,7 +9,6 @@ Every RUN is rolled out from the starts of the test split it was fitted with
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 
@@ -31,11 +30,7 @@ def register(sub):
     p.set_defaults(run=run)
 
 
-def rollout_config(seconds: float) -> configs.RolloutConfig:
-    """The report's rollout settings, shortened or lengthened to ``seconds`` (horizons past it are dropped)."""
-    base = configs.ROLLOUT
-    horizons = tuple(h for h in base.report_horizons_s if h < seconds) + (seconds,)
-    return dataclasses.replace(base, horizon_s=seconds, report_horizons_s=horizons)
+rollout_config = evaluation.rollout_config  # the report's settings, at another length
 
 
 def run(args):
