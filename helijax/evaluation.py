@@ -273,7 +273,8 @@ def rollout_metrics(result: rollout.Rollout, maneuver_names, config: RolloutConf
     """
     errs = state_errors(result.pred, result.true)
     rate = 1.0 / result.dt
-    steps = {f"{h:g}": features.lags_for(h, rate) for h in config.report_horizons_s}
+    # horizons past the rollouts' length (a shortened config keeping the default horizons) are not reported
+    steps = {f"{h:g}": n for h in config.report_horizons_s if (n := features.lags_for(h, rate)) < result.alive.shape[1]}
     per_man = {}
     for m in np.unique(result.maneuver):
         sel = result.maneuver == m
