@@ -308,10 +308,14 @@ def relu_multistep(**overrides) -> MultistepConfig:
     """relu-net-ms: relu-net's η heads through their own rollouts, K_r = 5 -> 10 -> 25 (0.1, 0.2, 0.5 s at 50 Hz).
 
     Small batches and bf16 matmuls: a K-step gradient of relu-net streams its
-    23 MB first layer three times per predicted sample.
+    23 MB first layer three times per predicted sample. On the paper preset
+    (a 3000-step fast relu-net), learning rate 2e-4 with the state term (λ = 1)
+    took the test 2 s attitude error from 17.2° to 13.3°; 5e-5 without it to
+    14.2°. In both runs the K_r = 25 stage did not improve the validation score,
+    so the K_r = 10 stage's model was kept.
     """
-    base = MultistepConfig(curriculum=(5, 10, 25), rollout_steps=25, steps=200, batch_size=16, learning_rate=1e-4,
-                           chunk_steps=200, matmul_dtype="bfloat16")
+    base = MultistepConfig(curriculum=(5, 10, 25), rollout_steps=25, state_weight=1.0, steps=100, batch_size=16,
+                           learning_rate=2e-4, chunk_steps=50, matmul_dtype="bfloat16")
     return dataclasses.replace(base, **overrides)
 
 
