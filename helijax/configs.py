@@ -312,10 +312,11 @@ def relu_multistep(**overrides) -> MultistepConfig:
     (a 3000-step fast relu-net), learning rate 2e-4 with the state term (λ = 1)
     took the test 2 s attitude error from 17.2° to 13.3°; 5e-5 without it to
     14.2°. In both runs the K_r = 25 stage did not improve the validation score,
-    so the K_r = 10 stage's model was kept.
+    so the K_r = 10 stage's model was kept. Validating at each stage's end only (chunk = steps) gives the same
+    choice in both runs (no mid-stage candidate was best) and saves a third of the validation rollouts.
     """
     base = MultistepConfig(curriculum=(5, 10, 25), rollout_steps=25, state_weight=1.0, steps=100, batch_size=16,
-                           learning_rate=2e-4, chunk_steps=50, matmul_dtype="bfloat16")
+                           learning_rate=2e-4, chunk_steps=100, matmul_dtype="bfloat16")
     return dataclasses.replace(base, **overrides)
 
 
