@@ -227,8 +227,8 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
             extra["rollout"] = stages.run("multi-step rollouts of every model", rollouts, prepared, config, res)
         mpc_flights = None
         if fly_mpc:
-            extra["mpc"], mpc_flights = stages.run("MPC in the loop (hover, funnel, loop)", fly_models, prepared,
-                                                   config, res, seed, progress)
+            label = f"MPC in the loop ({', '.join(t.name for t in config.mpc.tasks)})"
+            extra["mpc"], mpc_flights = stages.run(label, fly_models, prepared, config, res, seed, progress)
         metrics = evaluation.with_improvement(res.metrics)
         figs = stages.run("figures", make_figures, tmp, prepared, metrics, res.preds, res.target, relu_params,
                           ablation, sweep, extra, config, key)
