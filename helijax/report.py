@@ -380,8 +380,9 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
                   f"A receding-horizon controller (gradient shooting through each model's rollout, `helijax.mpc`) "
                   f"steers the simulator itself, hidden states and gusts included, on {', '.join(block['tasks'])}; "
                   f"{block['seeds']} flights per task from seed {block['seed']}, seeing the onboard EKF's "
-                  "estimate. Each cell is the mean over the flights with its 95 % interval over seeds; a flight that leaves the "
-                  "envelope is frozen there and keeps scoring ('left' counts them). The ideal row plans with "
+                  "estimate. Each cell is the mean over the flights with its 95 % interval over seeds; a flight "
+                  "that leaves the envelope is frozen there and keeps scoring ('left' counts them). The ideal row "
+                  "plans with "
                   "the simulator's own dynamics and true hidden states (an oracle), less the servo deadbands and "
                   "linkage backlash, whose zero gradient would stall gradient shooting.", "",
                   *mpc.mpc_table(block), "", *mpc.ranking_lines(block), "", f"![MPC]({figs.get('mpc', '')})", ""]
