@@ -3,3 +3,25 @@
 
 class HelijaxError(Exception):
     """Bad input a user can fix (a file, a line, a value); never a bug in helijax."""
+
+
+def not_a_file(path, missing: str = "missing file") -> str:
+    """Why ``path`` is not a readable regular file ('' when it is): missing, or a directory, FIFO or device.
+
+    Checked before opening, so a FIFO never blocks the reader and a device is never read.
+    """
+    import os
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return missing
+    except OSError as e:
+        return f"unreadable ({e.strerror})"
+    if stat.S_ISREG(mode):
+        return ""
+    kind = ("a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else
+            "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else
+            "not a plain file")
+    return f"not a regular file ({kind})"

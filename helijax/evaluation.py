@@ -144,8 +144,34 @@ def with_improvement(metrics: dict, base: str = BASELINE) -> dict:
     return {model: dict(entry, improvement_pct=imp[model]) for model, entry in metrics.items()}
 
 
+def first_nonfinite(tree, prefix: str = "") -> str | None:
+    """The dotted key of the first NaN/inf number in a nested dict/list of metrics, or None."""
+    if isinstance(tree, dict):
+        items = tree.items()
+    elif isinstance(tree, (list, tuple)):
+        items = ((str(i), v) for i, v in enumerate(tree))
+    elif isinstance(tree, (float, np.floating)) and not np.isfinite(tree):
+        return f"{prefix[:-1]} = {float(tree)}"
+    elif isinstance(tree, np.ndarray) and tree.dtype.kind == "f" and not np.all(np.isfinite(tree)):
+        return f"{prefix[:-1]} holds NaN/inf"
+    else:
+        return None
+    for k, v in items:
+        found = first_nonfinite(v, f"{prefix}{k}.")
+        if found:
+            return found
+    return None
+
+
 def write_metrics(path, metrics: dict) -> None:
-    """Write ``metrics`` as strict JSON (NaN/inf -> null), atomically."""
+    """Write ``metrics`` as strict JSON, atomically; undefined values are None (null), a NaN/inf is refused.
+
+    A non-finite metric means the model predicted NaN/inf: it is an error naming the metric, never a
+    result (nothing is written).
+    """
+    bad = first_nonfinite(metrics)
+    if bad is not None:
+        raise HelijaxError(f"{path}: not written: metric {bad} is not finite (the model predicts NaN/inf)")
     outputs.write_text_atomic(path, json.dumps(outputs.jsonable(metrics), indent=1, allow_nan=False) + "\n")
 
 

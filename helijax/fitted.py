@@ -23,6 +23,7 @@ import dataclasses
 import json
 import os
 import zipfile
+import zlib
 from typing import Any, Callable
 
 import jax
@@ -134,13 +135,10 @@ def export(model: Model, path) -> str:
             "signatures": {"predict": "window [b, W, F] -> f [b, 6]",
                            "step": "(state [b, 13], window [b, W, F], u [b, C]) -> (state, window)"}}
     path = os.fspath(path)
-    outputs.make_dir(os.path.dirname(os.path.abspath(path)))
-    tmp = path + ".tmp"
-    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
+    with outputs.atomic_file(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("meta.json", json.dumps(meta, indent=1))
         z.writestr("predict.jaxexport", bytes(predict.serialize()))
         z.writestr("step.jaxexport", bytes(step.serialize()))
-    os.replace(tmp, path)
     return path
 
 
@@ -160,15 +158,49 @@ class ExportedModel:
                                jnp.asarray(u_BxC, jnp.float32))
 
 
+# meta.json's fields and their JSON types (bool is not a number here)
+EXPORT_FIELDS = {"format_version": int, "model": str, "rate_hz": (int, float), "window_len": int, "controls": list,
+                 "features_per_row": int}
+EXPORT_MEMBERS = ("meta.json", "predict.jaxexport", "step.jaxexport")
+
+
+def _check_export_meta(path: str, meta) -> dict:
+    if not isinstance(meta, dict):
+        raise HelijaxError(f"{path}: not a helijax export (meta.json holds a {type(meta).__name__}, not an object)")
+    if meta.get("format_version") != EXPORT_FORMAT:
+        raise HelijaxError(f"{path}: export format {meta.get('format_version')!r}, expected {EXPORT_FORMAT}")
+    for key, kind in EXPORT_FIELDS.items():
+        value = meta.get(key)
+        if isinstance(value, bool) or not isinstance(value, kind):
+            raise HelijaxError(f"{path}: meta.json: '{key}' missing or of the wrong type (got {value!r})")
+    if not all(isinstance(c, str) for c in meta["controls"]) or meta["window_len"] < 1 or meta["rate_hz"] <= 0:
+        raise HelijaxError(f"{path}: meta.json: controls, window_len or rate_hz out of their domain")
+    if meta["features_per_row"] != features.row_size(len(meta["controls"])):
+        raise HelijaxError(f"{path}: meta.json: features_per_row {meta['features_per_row']} does not match "
+                           f"{len(meta['controls'])} controls")
+    return meta
+
+
 def load_exported(path) -> ExportedModel:
     """Read a file written by :func:`export`; a foreign or damaged file is one :class:`HelijaxError` line."""
     path = os.fspath(path)
+    if os.path.exists(path) and not os.path.isfile(path):
+        raise HelijaxError(f"{path}: not a regular file")
     try:
         with zipfile.ZipFile(path) as z:
-            meta = json.loads(z.read("meta.json"))
-            predict, step = z.read("predict.jaxexport"), z.read("step.jaxexport")
-    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as e:
-        raise HelijaxError(f"{path}: not a helijax export ({type(e).__name__}: {e})") from None
-    if meta.get("format_version") != EXPORT_FORMAT:
-        raise HelijaxError(f"{path}: export format {meta.get('format_version')!r}, expected {EXPORT_FORMAT}")
-    return ExportedModel(meta, jax_export.deserialize(bytearray(predict)), jax_export.deserialize(bytearray(step)))
+            raw = {name: z.read(name) for name in EXPORT_MEMBERS}
+        meta = json.loads(raw["meta.json"].decode("utf-8"))
+    except KeyError as e:
+        raise HelijaxError(f"{path}: not a helijax export (no member {e})") from None
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise HelijaxError(f"{path}: not a helijax export ({type(e).__name__}: {str(e)[:120]})") from None
+    meta = _check_export_meta(path, meta)
+    functions = []
+    for name in ("predict.jaxexport", "step.jaxexport"):
+        try:
+            functions.append(jax_export.deserialize(bytearray(raw[name])))
+        except Exception as e:  # noqa: BLE001 -- flatbuffers/struct raise anything on garbage bytes
+            raise HelijaxError(f"{path}: member {name} is damaged or not a jax.export serialisation "
+                               f"({type(e).__name__}: {str(e).splitlines()[0][:100] if str(e) else 'no detail'})"
+                               ) from None
+    return ExportedModel(meta, *functions)

@@ -90,6 +90,8 @@ def check_target(path, kind: str, *, overwrite: bool = False, flag: str = "--ove
         raise ValueError(f"unknown output kind {kind!r}")
     path = os.fspath(path)
     _writable_parent(path)
+    if os.path.islink(path):  # even to an empty directory: the rename would replace the link, not fill its target
+        raise OutputError(f"{path}: is a symbolic link ({os.readlink(path)}); give the directory itself")
     if not os.path.lexists(path) or _is_empty_dir(path):
         return "new"
     if not os.path.isdir(path) or os.path.islink(path):
@@ -151,15 +153,28 @@ def commit(tmp: str, path: str, kind: str, *, overwrite: bool, flag: str = "--ov
     shutil.rmtree(trash, ignore_errors=True)
 
 
-def write_text_atomic(path, text: str) -> None:
-    """Write a file through a temporary sibling and a rename (readers never see half of it)."""
+def exclusive_sibling(path, suffix: str = ".tmp") -> str:
+    """A new, empty, uniquely named file beside ``path`` (``O_EXCL`` via ``tempfile.mkstemp``): the one way
+    helijax names a temporary file, so it can never reuse or clobber a file of the user's (``path + '.tmp'``)."""
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=directory)
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=suffix, dir=directory)
+    os.close(fd)
+    return tmp
+
+
+@contextlib.contextmanager
+def atomic_file(path):
+    """Yield an :func:`exclusive_sibling` of ``path`` to write; rename it onto ``path`` when the block succeeds.
+
+    On an error the temporary file is removed and ``path`` is untouched. The file gets normal (umask)
+    permissions, not mkstemp's 0600.
+    """
+    path = os.fspath(path)
+    tmp = exclusive_sibling(path)
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        yield tmp
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
@@ -168,6 +183,12 @@ def write_text_atomic(path, text: str) -> None:
         with contextlib.suppress(OSError):
             os.remove(tmp)
         raise
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Write a file through a temporary sibling and a rename (readers never see half of it)."""
+    with atomic_file(path) as tmp, open(tmp, "w") as fh:
+        fh.write(text)
 
 
 def read_json_object(path, error=HelijaxError) -> dict:

@@ -12,7 +12,6 @@ K units shown.
 
 from __future__ import annotations
 
-import os
 import zlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -22,6 +21,8 @@ import numpy as np
 # Figure, not pyplot: saving a bare Figure to PNG always goes through the Agg canvas, so there is no need
 # for matplotlib.use(), which would switch the backend of a caller's whole process (e.g. a notebook).
 from matplotlib.figure import Figure
+
+from helijax import outputs
 
 DPI = 150
 
@@ -168,9 +169,8 @@ def _save(fig: Figure, path) -> Path:
         raise ValueError(f"{path}: figures are written as PNG; give a path ending in .png")
     path.parent.mkdir(parents=True, exist_ok=True)
     # Write then rename so a crash mid-write never leaves a truncated PNG behind for `reproduce`.
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fig.savefig(tmp, dpi=DPI, format="png")
-    os.replace(tmp, path)
+    with outputs.atomic_file(path) as tmp:  # a unique, exclusively created name: never a file of the user's
+        fig.savefig(tmp, dpi=DPI, format="png")
     return path
 
 

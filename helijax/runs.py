@@ -11,6 +11,15 @@
 (its fit configuration), ``data`` (path and SHA-256 of the dataset, when fitted
 from a directory) and free-form ``fit`` facts (examples, validation, warnings).
 ``model.json`` is written last: a directory with it is a complete run.
+
+A run is self-contained and checked on load (:func:`load_run`): every path it
+names (``arrays``) must resolve inside the run directory; ``params_sha256``
+(SHA-256 of ``params.npz``) and ``run_sha256`` (of the fields that say how to
+read the parameters: model, description, prepare, rate, window, controls)
+must match, so neither another run's parameters nor an edited horizon, rate
+or control list is used silently; every parameter must be finite. Runs
+written before the digests existed (no ``params_sha256``) load with the other
+checks only.
 """
 
 from __future__ import annotations
@@ -19,7 +28,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 
 import numpy as np
 
@@ -46,6 +54,47 @@ def data_hash(directory) -> str:
     return h.hexdigest()
 
 
+def file_hash(path) -> str:
+    """SHA-256 of one file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# The fields of model.json that say how the parameters are read and what data they expect.
+IDENTITY_FIELDS = ("model", "description", "arrays", "prepare", "rate_hz", "window_len", "controls", "params_sha256")
+
+
+def identity_hash(meta: dict) -> str:
+    """SHA-256 of :data:`IDENTITY_FIELDS` of a run's metadata (canonical JSON)."""
+    doc = {k: meta.get(k) for k in IDENTITY_FIELDS}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def inside_run(directory: str, name, path_json: str, field: str) -> str:
+    """``directory/name`` if ``name`` is a plain relative path that resolves inside the run, else one line."""
+    if not isinstance(name, str) or not name:
+        raise HelijaxError(f"{path_json}: '{field}' must name a file of the run, got {name!r}")
+    root = os.path.realpath(directory)
+    full = os.path.realpath(os.path.join(directory, name))
+    if os.path.isabs(name) or os.path.commonpath([root, full]) != root or full == root:
+        raise HelijaxError(f"{path_json}: '{field}' = {name!r} points outside the run directory; a run may only "
+                           "name its own files (refusing to read another run's)")
+    return os.path.join(directory, name)
+
+
+def _check_finite(npz: str, arrays: dict) -> None:
+    for key, a in arrays.items():
+        a = np.asarray(a)
+        if a.dtype.kind in "fc" and not np.all(np.isfinite(a)):
+            bad = int(np.sum(~np.isfinite(a)))
+            kind = "NaN" if np.isnan(a).any() else "inf"
+            raise HelijaxError(f"{npz}: array '{key}' holds {kind} ({bad} of {a.size} values are not finite); "
+                               "the run is damaged or its fit diverged (refit it)")
+
+
 def config_json(config) -> dict | None:
     if config is None:
         return None
@@ -65,13 +114,9 @@ def save_run(directory, name: str, params, prepared, *, config=None, data: dict 
     arrays, description = spec.to_arrays(params)
     directory = os.fspath(directory)
     outputs.make_dir(directory)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-params-", suffix=".npz", dir=directory)
-    os.close(fd)
-    np.savez(tmp, **arrays)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    os.replace(tmp, os.path.join(directory, PARAMS_NPZ))
+    with outputs.atomic_file(os.path.join(directory, PARAMS_NPZ)) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)  # a file object: np.savez would append ".npz" to a name
+    params_sha = file_hash(os.path.join(directory, PARAMS_NPZ))
     meta = {
         "format_version": FORMAT_VERSION,
         "helijax_version": __version__,
@@ -87,7 +132,10 @@ def save_run(directory, name: str, params, prepared, *, config=None, data: dict 
         "config": config_json(config),
         "data": data,
         "fit": fit or {},
+        "params_sha256": params_sha,
     }
+    meta = outputs.jsonable(meta)
+    meta["run_sha256"] = identity_hash(meta)
     path = os.path.join(directory, MODEL_JSON)
     outputs.write_text_atomic(path, json.dumps(outputs.jsonable(meta), indent=1, allow_nan=False))
     return path
@@ -121,16 +169,29 @@ def read_meta(directory) -> dict:
 def load_run(directory) -> tuple[models.ModelSpec, object, dict]:
     """``(spec, params, meta)`` of a run written by :func:`save_run`; every inconsistency is one line."""
     meta = read_meta(directory)
-    path = os.path.join(os.fspath(directory), MODEL_JSON)
-    npz = os.path.join(os.fspath(directory), meta.get("arrays", PARAMS_NPZ))
+    directory = os.fspath(directory)
+    path = os.path.join(directory, MODEL_JSON)
+    npz = inside_run(directory, meta.get("arrays", PARAMS_NPZ), path, "arrays")
     if not os.path.isfile(npz):
         raise HelijaxError(f"{npz}: missing (the run's parameters)")
+    recorded = meta.get("params_sha256")
+    if recorded is not None:
+        if file_hash(npz) != recorded:
+            raise HelijaxError(f"{npz}: does not match the params_sha256 recorded in {path} (the parameters were "
+                               "replaced or damaged after the fit; refit the run)")
+        if meta.get("run_sha256") != identity_hash(meta):
+            raise HelijaxError(f"{path}: edited after the fit: one of {', '.join(IDENTITY_FIELDS)} no longer matches "
+                               "its run_sha256 (an edited horizon, rate or control list would read the parameters "
+                               "on other windows; refit the run)")
     spec = models.get(meta["model"])
     arrays = read_arrays(npz)
+    _check_finite(npz, arrays)
     try:
         params = spec.from_arrays(arrays, meta["description"])
     except HelijaxError as e:
         raise HelijaxError(f"{npz}: {e}") from None
+    except (KeyError, ValueError, TypeError, IndexError) as e:
+        raise HelijaxError(f"{npz}: does not fit the description in {path} ({type(e).__name__}: {e})") from None
     prep = meta["prepare"]
     try:
         k_data = features.lags_for(float(prep["horizon_s"]), float(prep["rate_hz"]))
@@ -142,4 +203,10 @@ def load_run(directory) -> tuple[models.ModelSpec, object, dict]:
                            f"the parameters in {os.path.basename(npz)} read {k_model}")
     if meta.get("window_len") not in (None, k_model + 1):
         raise HelijaxError(f"{path}: window_len {meta['window_len']} disagrees with the parameters ({k_model + 1})")
+    if meta.get("rate_hz") not in (None, prep["rate_hz"]):
+        raise HelijaxError(f"{path}: rate_hz {meta['rate_hz']} disagrees with prepare.rate_hz {prep['rate_hz']}")
+    controls = meta.get("controls")
+    if controls is not None and (not isinstance(controls, list) or len(controls) != spec.num_controls(params)):
+        raise HelijaxError(f"{path}: controls {controls!r} disagree with the parameters "
+                           f"({spec.num_controls(params)} control channels)")
     return spec, params, meta

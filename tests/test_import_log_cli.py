@@ -143,8 +143,10 @@ def test_frames_auto_follows_the_evidence(toy_parts, tmp_path, capsys):
     write_csv(tmp_path / "toy_005.csv", cols)
     (tmp_path / "map.toml").write_text(toml.replace('frame = "body"\n\n[rates]', 'frame = "NED"\n\n[rates]'))
     argv = ["--columns", str(tmp_path / "map.toml"), *QUICK]
-    assert _run("csv", tmp_path / "toy_005.csv", tmp_path / "a", *argv) == 0
-    assert "rerun with --frames auto to use body" in capsys.readouterr().out  # the map says NED; the data disagree
+    assert _run("csv", tmp_path / "toy_005.csv", tmp_path / "a", *argv) == 2  # the map says NED; the data disagree
+    err = capsys.readouterr().err
+    assert "[velocity] looks like body-frame v labelled world" in err and "--frames auto to use body" in err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "a").exists()
     assert _run("csv", tmp_path / "toy_005.csv", tmp_path / "b", *argv, "--frames", "auto") == 0
     parts = load_dataset(tmp_path / "b")
     idx = np.round(parts.t[0] * 100).astype(int)

@@ -114,12 +114,16 @@ def swapped_root(toy_parts, tmp_path_factory):
     return str(root)
 
 
-def test_wrong_frames_are_reported(swapped_root):
-    _, report = stanford.import_flights(swapped_root, rate_hz=100.0, part_s=1.0)
-    warnings = report.flights[0].warnings
-    assert len(warnings) == 2
-    assert "body-frame v" in warnings[0] and "--velocity-frame body" in warnings[0]
-    assert "world-frame w" in warnings[1] and "--rate-frame world" in warnings[1]
+def test_wrong_frames_are_refused_naming_the_fix(swapped_root):
+    with pytest.raises(LogFormatError) as e:
+        stanford.import_flights(swapped_root, rate_hz=100.0, part_s=1.0)
+    assert "[velocity] looks like body-frame v labelled world" in str(e.value)
+    assert "rerun with --velocity-frame body" in str(e.value) and "--accept-inconsistent" in str(e.value)
+    cfg = dataclasses.replace(stanford.ImportConfig(), accept_inconsistent=True)
+    _, report = stanford.import_flights(swapped_root, rate_hz=100.0, part_s=1.0, config=cfg)
+    found = report.flights[0].inconsistent
+    assert len(found) == 2 and "body-frame v" in found[0] and "world-frame w" in found[1]
+    assert "--rate-frame world" in found[1]
 
 
 def test_auto_frames_recover_body_states(toy_parts, swapped_root):
@@ -160,8 +164,8 @@ def test_slow_control_log_is_held(toy_parts, tmp_path):
 
 
 def _row(t, q=(0.0, 0.0, 0.0, 1.0), v=(0.0, 0.0, 0.0), tag="0"):
-    """One smoother.txt line: tag, t, r, q (x y z w), v, ω, a, α, euler."""
-    vals = [t, 0.0, 0.0, -1.0, *q, *v] + [0.0] * 12
+    """One smoother.txt line: tag, t, r, q (x y z w), v, ω, a, α, euler; r moves with v (ṙ = v, a consistent log)."""
+    vals = [t, v[0] * t, v[1] * t, -1.0 + v[2] * t, *q, *v] + [0.0] * 12
     return " ".join([tag] + [f"{x:.6f}" for x in vals])
 
 

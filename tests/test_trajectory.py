@@ -172,12 +172,19 @@ def test_world_rates_are_converted_and_auto_finds_them(toy_parts):
         np.testing.assert_allclose(parts.v[0], v[idx], atol=1e-5)
 
 
-def test_the_wrong_frame_warns_with_the_callers_setting_name(toy_parts):
+def test_the_wrong_frame_is_refused_with_the_callers_setting_name(toy_parts):
     t, r, q, v, w, u = _toy(toy_parts)
     cfg = dataclasses.replace(ARRAYS, velocity_frame="world")  # the log's v is body-frame
-    _, rep = trajectory.from_trajectory(t, r, q, v, w, u, rate_hz=100.0, part_s=1.0, config=cfg,
-                                        names={"velocity_frame": "--vf"})
-    assert len(rep.warnings) == 1 and "body-frame v" in rep.warnings[0] and "rerun with --vf body" in rep.warnings[0]
+    names = {"velocity_frame": "--vf", "accept_inconsistent": "--ok"}
+    with pytest.raises(trajectory.InconsistentLogError) as e:
+        trajectory.from_trajectory(t, r, q, v, w, u, rate_hz=100.0, part_s=1.0, config=cfg, names=names)
+    msg = str(e.value)
+    assert "[velocity] looks like body-frame v labelled world" in msg and "rerun with --vf body" in msg
+    assert msg.endswith("pass --ok") and "\n" not in msg
+    # accepted on request: imported as configured, the problem recorded in the report
+    _, rep = trajectory.from_trajectory(t, r, q, v, w, u, rate_hz=100.0, part_s=1.0, names=names,
+                                        config=dataclasses.replace(cfg, accept_inconsistent=True))
+    assert rep.velocity_frame == "world" and len(rep.inconsistent) == 1 and "body-frame v" in rep.inconsistent[0]
 
 
 def test_invalid_rows_split_and_may_hold_anything(toy_parts):

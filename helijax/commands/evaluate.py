@@ -59,13 +59,26 @@ def prepared_for(meta: dict, data_dir, cache: dict):
     return cache[key]
 
 
+def check_controls(run_dir, meta: dict, prepared, data_dir) -> None:
+    """The data must carry the controls the run was fitted with (also with --allow-other-data)."""
+    want, got = list(meta.get("controls") or []), list(prepared.control_names)
+    if len(want) != len(got):
+        raise HelijaxError(f"{data_dir} has {len(got)} control channels ({', '.join(got)}), but {run_dir} was fitted "
+                           f"with {len(want)} ({', '.join(want)}); its model cannot read this data")
+
+
 def run(args):
     if args.out:
         outputs.check_target(args.out, "comparison", overwrite=args.overwrite)
     loaded = load_checked(args.runs, args.data, args.allow_other_data)
     combined, per_run, cache = {}, [], {}
+    for run_dir, _spec, _params, meta in loaded:
+        check_controls(run_dir, meta, prepared_for(meta, args.data, cache), args.data)
     for run_dir, spec, params, meta in loaded:
         entry = evaluation.evaluate_model(spec, params, prepared_for(meta, args.data, cache), args.split)
+        bad = evaluation.first_nonfinite(entry)
+        if bad is not None:
+            raise HelijaxError(f"{run_dir}: metric {bad} is not finite (the model predicts NaN/inf); nothing written")
         for warning in (meta.get("fit") or {}).get("warnings", []):
             if "over-fitted" in warning:
                 print(f"helijax evaluate: warning: {run_dir}: {warning} (at fit time)", file=sys.stderr)

@@ -146,6 +146,10 @@ def _workdir(args) -> tuple[str, str | None]:
         if outputs.kind_of(out) != "run" or not os.path.isdir(os.path.join(out, "checkpoints")):
             raise HelijaxError(f"{out}: no checkpointed run to resume (expected {out}/checkpoints)")
         return out, None
+    if (not args.overwrite and os.path.isfile(os.path.join(out, outputs.IN_PROGRESS_RUN))
+            and not os.path.isfile(os.path.join(out, runs.MODEL_JSON))):
+        raise HelijaxError(f"{out}: holds a run that was stopped before it finished (checkpoints, no model.json); "
+                           "pass --resume to continue it, or --overwrite to start it again")
     if outputs.check_target(out, "run", overwrite=args.overwrite) == "new":
         outputs.make_dir(out)
         return out, None
@@ -161,9 +165,22 @@ def _holds_no_step(workdir: str) -> bool:
                                                            set(os.listdir(ckpt)) <= {"run.json"})
 
 
-def _warnings(prepared) -> list[str]:
-    return [f"the {name} split is empty (no part gives a window of {prepared.horizon_s:g} s)"
-            for name in ("val", "test") if prepared.splits[name].num_examples == 0]
+def _warnings(prepared, config=None) -> list[str]:
+    """What a user should know about the data before a fit: empty splits (with the real cause)."""
+    out = []
+    total = sum(s.parts.num_parts for s in prepared.splits.values())
+    for name in ("val", "test"):
+        split = prepared.splits[name]
+        if split.parts.num_parts == 0:
+            out.append(f"the {name} split is empty: it got 0 of the {total} parts (split "
+                       f"{'/'.join(str(n) for n in prepared.split_sizes)} by part; more parts are needed)")
+        elif split.num_examples == 0:
+            out.append(f"the {name} split is empty: none of its {split.parts.num_parts} parts gives a window of "
+                       f"{prepared.horizon_s:g} s")
+    if getattr(config, "base", None) == "auto" and prepared.splits["val"].num_examples == 0:
+        out.append("--base auto chooses each head's base on the validation split, which is empty: every head "
+                   "falls back to quadratic-lag")
+    return out
 
 
 OVERFIT_RATIO = 2.0  # validation RMS over training RMS above which a fit is reported as over-fitted
@@ -190,7 +207,7 @@ def run(args):
     try:
         digest = runs.data_hash(args.data)
         prepared = prepare_data(args.data, args.rate, args.horizon, args.seed)
-        warnings = _warnings(prepared)
+        warnings = _warnings(prepared, config)
         for w in warnings:
             print(f"helijax fit: warning: {w}", file=sys.stderr)
         ckpt = os.path.join(workdir, "checkpoints") if args.model in TRAINED else None

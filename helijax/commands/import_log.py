@@ -59,6 +59,9 @@ def register(sub):
     p.add_argument("--frames", choices=("log", "auto"), default="log",
                    help="frames of v and ω: as the format (or the column map) says (default), or auto: per flight, "
                    "whichever of world and body the data fit better")
+    p.add_argument("--accept-inconsistent", action="store_true",
+                   help="import a log whose quantities disagree (ṙ vs v, q̇ vs ω: a mislabelled unit or frame) "
+                   "anyway; each failed check is recorded in dataset.json (import_report) and printed")
     p.add_argument("--columns", metavar="MAP.toml", default=None, help="csv: the TOML column map (required)")
     p.add_argument("--attitude", choices=dataflash.ATTITUDE_SOURCES, default=None,
                    help="dataflash: attitude from the EKF quaternion (XKQ/NKQ) or ATT (default auto: the EKF's)")
@@ -98,7 +101,8 @@ def _progress(paths):
 
 def run(args):
     _check_flags(args)
-    overrides = {"start": args.start, "state_rate_hz": args.state_rate, "stream_gap_factor": args.gap_factor}
+    overrides = {"start": args.start, "state_rate_hz": args.state_rate, "stream_gap_factor": args.gap_factor,
+                 "accept_inconsistent": args.accept_inconsistent}
     if args.idle_seconds is not None:
         overrides["idle_skip_s"] = args.idle_seconds
     if args.frames == "auto":

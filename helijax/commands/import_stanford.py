@@ -48,13 +48,17 @@ def register(sub):
     p.add_argument("--idle-seconds", type=float, default=None,
                    help=f"with --start ground: always drop this much at the start of each flight "
                         f"(s; default {DEFAULTS.idle_skip_s:g})")
+    p.add_argument("--accept-inconsistent", action="store_true",
+                   help="import a log whose quantities disagree (ṙ vs v, q̇ vs ω: a mislabelled unit or frame) "
+                   "anyway; each failed check is recorded in dataset.json (import_report) and printed")
     p.set_defaults(run=run)
 
 
 def run(args):
     if args.idle_seconds is not None and args.start != "ground":
         raise HelijaxError(f"--idle-seconds applies to --start ground only (got --start {args.start})")
-    overrides = {"velocity_frame": args.velocity_frame, "rate_frame": args.rate_frame, "start": args.start}
+    overrides = {"velocity_frame": args.velocity_frame, "rate_frame": args.rate_frame, "start": args.start,
+                 "accept_inconsistent": args.accept_inconsistent}
     if args.gap_seconds is not None:
         overrides["gap_threshold_s"] = args.gap_seconds
     if args.idle_seconds is not None:

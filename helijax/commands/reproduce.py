@@ -4,7 +4,9 @@ import dataclasses
 
 from helijax import configs, study
 from helijax.commands.common import nonnegative_int
-from helijax.data import cache
+from helijax.data import cache, pipeline
+from helijax.data.dataset import load_dataset
+from helijax.errors import HelijaxError
 
 
 def register(sub):
@@ -25,8 +27,21 @@ def register(sub):
     p.set_defaults(run=run)
 
 
+def check_split(data_dir: str, num_parts: int, seed: int, sizes) -> None:
+    """Refuse data too small for the study's split before any work (so no empty --out is left behind)."""
+    empty = [k for k, v in pipeline.split_parts(num_parts, seed, sizes).items() if len(v) == 0]
+    if empty:
+        need = next((n for n in range(num_parts + 1, 10_000)
+                     if all(len(v) for v in pipeline.split_parts(n, seed, sizes).values())), None)
+        raise HelijaxError(f"{data_dir}: {num_parts} parts are too few for the study's split "
+                           f"{'/'.join(str(n) for n in sizes)} by part: the {' and '.join(empty)} split would get "
+                           f"0 parts" + (f" (at least {need} parts are needed)" if need else ""))
+
+
 def run(args):
     config = configs.get(args.config)
+    if args.data:
+        check_split(args.data, load_dataset(args.data).num_parts, args.seed, config.protocol.split)
     if args.vehicle:
         config = dataclasses.replace(config, sim_vehicle=args.vehicle)
     study.run_study(config, seed=args.seed, recipe=args.recipe, data_dir=args.data,

@@ -15,7 +15,8 @@ import os
 
 from helijax import configs, evaluation, outputs, plots, report
 from helijax.commands.common import positive_float
-from helijax.commands.evaluate import load_checked, prepared_for
+from helijax.commands.evaluate import check_controls, load_checked, prepared_for
+from helijax.errors import HelijaxError
 
 
 def register(sub):
@@ -45,6 +46,19 @@ def run(args):
     blocks, cache = {}, {}
     for run_dir, spec, params, meta in loaded:
         prepared = prepared_for(meta, args.data, cache)
+        check_controls(run_dir, meta, prepared, args.data)
+        steps = int(round(args.seconds * float(meta["rate_hz"])))
+        if steps < 1:
+            raise HelijaxError(f"--seconds {args.seconds:g} is shorter than one step of {run_dir} "
+                               f"({1 / float(meta['rate_hz']):g} s at {float(meta['rate_hz']):g} Hz)")
+        lengths = prepared.splits[args.split].parts.length
+        need = prepared.num_lags + 1 + steps  # features.rollout_starts: the history window, then the steps
+        if not len(lengths) or int(lengths.max()) < need:
+            rate = float(meta["rate_hz"])
+            longest = f"the longest is {int(lengths.max()) / rate:g} s" if len(lengths) else "it has no part"
+            raise HelijaxError(f"{args.data}: no {args.split} part is long enough for a {args.seconds:g} s rollout "
+                               f"of {run_dir} ({longest}; a rollout needs {need / rate:g} s: "
+                               f"{(need - steps) / rate:g} s of history, then {steps / rate:g} s)")
         key = spec.name if spec.name not in blocks else f"{spec.name}@{os.path.basename(os.path.normpath(run_dir))}"
         result = evaluation.evaluate_rollouts({key: (spec.predict_window, params)}, prepared.splits[args.split],
                                               prepared.maneuver_names, config)

@@ -34,6 +34,7 @@ from helijax import rotations
 from helijax.configs import PROTOCOL
 from helijax.data import streams, trajectory
 from helijax.data.streams import LogConfig, LogFlight, LogFormatError, Stream
+from helijax.errors import not_a_file
 
 # SI value of one logged unit.
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -173,7 +174,7 @@ def parse_map(path: str, doc: Mapping) -> ColumnMap:
     if not (isinstance(delimiter, str) and len(delimiter) == 1 and delimiter not in '"\n\r'):
         raise LogFormatError(f"{path}: delimiter must be one character, got {delimiter!r}")
     attitude, kind, order = _attitude(path, doc)
-    return ColumnMap(
+    cmap = ColumnMap(
         path=path, delimiter=delimiter,
         time=_quantity(path, doc, "time", TIME_UNITS),
         position=_quantity(path, doc, "position", LENGTH_UNITS, WORLD_FRAMES, "NED"),
@@ -181,13 +182,23 @@ def parse_map(path: str, doc: Mapping) -> ColumnMap:
         velocity=_quantity(path, doc, "velocity", SPEED_UNITS, WORLD_FRAMES + ("body",), "NED"),
         rates=_quantity(path, doc, "rates", RATE_UNITS, ("body",) + WORLD_FRAMES, "body"),
         controls=_controls(path, doc))
+    seen = {}
+    for section, cols in cmap.quantities().items():
+        for c in cols:
+            if c in seen:
+                other = "twice" if seen[c] == section else f"and so does [{seen[c]}]"
+                raise LogFormatError(f"{path}: [{section}] names column {c!r} {other}; each column gives one value "
+                                     "of one quantity")
+            seen[c] = section
+    return cmap
 
 
 def read_map(path) -> ColumnMap:
     """Read and check a TOML column map (``--columns MAP.toml``)."""
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise LogFormatError(f"{path}: missing column map")
+    problem = not_a_file(path, "missing column map")
+    if problem:
+        raise LogFormatError(f"{path}: {problem}")
     try:
         with open(path, "rb") as fh:
             doc = tomllib.load(fh)
@@ -214,8 +225,9 @@ class Table:
 
 
 def _text(path: str) -> str:
-    if not os.path.isfile(path):
-        raise LogFormatError(f"{path}: missing file")
+    problem = not_a_file(path)
+    if problem:
+        raise LogFormatError(f"{path}: {problem}")
     with open(path, "rb") as fh:
         data = fh.read()
     try:
@@ -232,7 +244,11 @@ def _header(path, lines, cmap: ColumnMap) -> tuple[list[str], list[int]]:
     head = next(csv.reader([lines[0]], delimiter=cmap.delimiter))
     names = [h.strip() for h in head]
     index = {}
+    wanted = {c for cols in cmap.quantities().values() for c in cols}
     for i, name in enumerate(names):
+        if name in index and name in wanted:  # which of the two is meant? (an unused duplicate is harmless)
+            raise LogFormatError(f"{path}:1: column {name!r} appears twice in the header (columns {index[name] + 1} "
+                                 f"and {i + 1}); the map cannot tell which one it names")
         index.setdefault(name, i)
     used = []
     for section, cols in cmap.quantities().items():
@@ -369,14 +385,6 @@ def _stream(table: Table, rows, t_R, x_n3, section: str) -> Stream:
     return Stream(section, t_R[rows], x_n3, lambda i, line=line: f"{table.path}:{int(line[i])}: [{section}]")
 
 
-def _attitude_x(cmap: ColumnMap, raw_n):
-    """The raw attitude cells as scalar-first quaternions in the map's frame."""
-    if cmap.attitude_kind == "euler":
-        a = raw_n * cmap.attitude.scale
-        return trajectory.bucketed(rotations.from_euler, a[:, 0], a[:, 1], a[:, 2])
-    return raw_n[:, [3, 0, 1, 2]] if cmap.order == "xyzw" else raw_n
-
-
 def _description(cmap: ColumnMap, section: str) -> str:
     qty = getattr(cmap, section)
     unit = f" [{qty.unit}]" if qty.unit else ""
@@ -405,6 +413,66 @@ def _time(table: Table, cmap: ColumnMap, skip: bool):
     return table.values[:, k] * cmap.time.scale, has, bad
 
 
+def _position(cmap: ColumnMap, raw_n3, frame: str):
+    pos = raw_n3 * cmap.position.scale
+    return ned_from_enu(pos) if frame == "ENU" else pos
+
+
+def _quaternions(cmap: ColumnMap, raw_n, frame: str, scale: float, order: str):
+    """The attitude cells as body FRD -> NED quaternions, read with ``frame``, ``scale`` (Euler) and ``order``."""
+    if cmap.attitude_kind == "euler":
+        a = raw_n * scale
+        q = trajectory.bucketed(rotations.from_euler, a[:, 0], a[:, 1], a[:, 2])
+    else:
+        q = raw_n[:, [3, 0, 1, 2]] if order == "xyzw" else raw_n
+    return quaternion_ned_frd(q, frame)  # keeps |q|: the norm check still holds
+
+
+def _units(cmap: ColumnMap) -> dict:
+    """Each section's labelled unit and its family, for the consistency check's diagnosis."""
+    out = {"time": (cmap.time.unit, TIME_UNITS), "position": (cmap.position.unit, LENGTH_UNITS),
+           "velocity": (cmap.velocity.unit, SPEED_UNITS), "rates": (cmap.rates.unit, RATE_UNITS)}
+    if cmap.attitude_kind == "euler":
+        out["attitude"] = (cmap.attitude.unit, ANGLE_UNITS)
+    return out
+
+
+def _alternatives(table: Table, cmap: ColumnMap, got: dict, t_R) -> dict:
+    """Other readings of each section's cells (another frame, Euler unit or quaternion order), built on demand.
+
+    ``section -> {reading: (state key, thunk -> Stream, what the map says instead)}``; the consistency
+    check tries them only when a check fails, to name the likely mislabel.
+    """
+    att = cmap.attitude.frame
+
+    def stream(section, make):
+        return lambda: _stream(table, got[section][0], t_R, make(), section)
+
+    def vector(section, key, frames):
+        qty = getattr(cmap, section)
+        raw = got[section][1] * qty.scale
+        return {f"frame {f}": (key, stream(section, lambda f=f: _world_or_body(raw, f, att)[0]), f"frame {qty.frame}")
+                for f in frames if f != qty.frame}
+
+    raw_q, pos = got["attitude"][1], cmap.position
+    attitude = {f"frame {f}": ("q", stream("attitude", lambda f=f: _quaternions(
+        cmap, raw_q, f, cmap.attitude.scale, cmap.order)), f"frame {att}") for f in WORLD_FRAMES if f != att}
+    if cmap.attitude_kind == "euler":
+        attitude.update({u: ("q", stream("attitude", lambda s=s: _quaternions(cmap, raw_q, att, s, "")),
+                             cmap.attitude.unit) for u, s in ANGLE_UNITS.items() if u != cmap.attitude.unit})
+    else:
+        other = "xyzw" if cmap.order == "wxyz" else "wxyz"
+        attitude[f"order {other}"] = ("q", stream("attitude", lambda: _quaternions(cmap, raw_q, att, 1.0, other)),
+                                      f"order {cmap.order}")
+    return {
+        "velocity": vector("velocity", "v", WORLD_FRAMES + ("body",)),
+        "position": {f"frame {f}": ("r", stream("position", lambda f=f: _position(cmap, got["position"][1], f)),
+                                    f"frame {pos.frame}") for f in WORLD_FRAMES if f != pos.frame},
+        "attitude": attitude,
+        "rates": vector("rates", "w", ("body",) + WORLD_FRAMES),
+    }
+
+
 def read_csv_flight(path, cmap: ColumnMap, config: LogConfig = streams.DEFAULT_CONFIG,
                     skip: bool = False) -> LogFlight:
     """One CSV file -> a :class:`LogFlight` of streams in SI units, NED and body FRD."""
@@ -418,20 +486,21 @@ def read_csv_flight(path, cmap: ColumnMap, config: LogConfig = streams.DEFAULT_C
         got[section] = (rows, raw)
         skipped += bad
     att = cmap.attitude.frame
-    pos = got["position"][1] * cmap.position.scale
-    r = ned_from_enu(pos) if cmap.position.frame == "ENU" else pos
-    q = quaternion_ned_frd(_attitude_x(cmap, got["attitude"][1]), att)  # keeps |q|: the norm check still holds
-    v, v_frame = _world_or_body(got["velocity"][1] * cmap.velocity.scale, cmap.velocity.frame, att)
-    w, w_frame = _world_or_body(got["rates"][1] * cmap.rates.scale, cmap.rates.frame, att)
     made = {k: _stream(table, got[sec][0], t_R, x, sec) for k, sec, x in (
-        ("r", "position", r), ("q", "attitude", q), ("v", "velocity", v), ("w", "rates", w),
+        ("r", "position", _position(cmap, got["position"][1], cmap.position.frame)),
+        ("q", "attitude", _quaternions(cmap, got["attitude"][1], att, cmap.attitude.scale, cmap.order)),
+        ("v", "velocity", _world_or_body(got["velocity"][1] * cmap.velocity.scale, cmap.velocity.frame, att)[0]),
+        ("w", "rates", _world_or_body(got["rates"][1] * cmap.rates.scale, cmap.rates.frame, att)[0]),
         ("u", "controls", got["controls"][1]))}
+    v_frame = _world_or_body(np.zeros((0, 3)), cmap.velocity.frame, att)[1]
+    w_frame = _world_or_body(np.zeros((0, 3)), cmap.rates.frame, att)[1]
     mapping = {k: _description(cmap, sec) for k, sec in (("r", "position"), ("q", "attitude"), ("v", "velocity"),
                                                          ("w", "rates"))}
     mapping["u"] = ", ".join(f"{n} = {c}" for n, c in cmap.controls) + " (as logged)"
     return LogFlight(file=path, name=streams.flight_name(path), maneuver=streams.maneuver_of(path, config), **made,
                      control_names=tuple(n for n, _ in cmap.controls), velocity_frame=v_frame, rate_frame=w_frame,
-                     mapping=mapping, skipped=tuple(skipped))
+                     mapping=mapping, skipped=tuple(skipped), units=_units(cmap),
+                     alternatives=_alternatives(table, cmap, got, t_R))
 
 
 def import_csv(src, columns, *, rate_hz: float = PROTOCOL.rate_hz, part_s: float = PROTOCOL.part_s,

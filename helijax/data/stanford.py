@@ -45,7 +45,7 @@ from helijax.data.trajectory import (
     TrajectoryConfig,
     TrajectoryError,
 )
-from helijax.errors import HelijaxError
+from helijax.errors import HelijaxError, not_a_file
 
 SMOOTHER_FILE = "smoother.txt"
 CONTROLS_FILE = "controls.txt"
@@ -119,6 +119,7 @@ class ImportConfig(TrajectoryConfig):
 # The command-line flag of each setting, so that messages name what the user typed.
 FLAGS = {"rate_hz": "--rate", "part_s": "--part-seconds", "gap_threshold_s": "--gap-seconds",
          "idle_skip_s": "--idle-seconds", "velocity_frame": "--velocity-frame", "rate_frame": "--rate-frame",
+         "accept_inconsistent": "--accept-inconsistent",
          "start": "--start", "min_part_s": "--min-part-seconds"}
 
 
@@ -147,8 +148,9 @@ def _fail(path, line, problem):
 
 
 def _read_bytes(path: str) -> bytes:
-    if not os.path.isfile(path):
-        raise LogFormatError(f"{path}: missing file")
+    problem = not_a_file(path)
+    if problem:
+        raise LogFormatError(f"{path}: {problem}")
     with open(path, "rb") as fh:
         data = fh.read()
     if not data.strip():
@@ -257,7 +259,8 @@ def read_log(path: str, cmap: ColumnMap, skip_bad_rows: bool = False, check_quat
 def find_flights(src: str) -> list[str]:
     """Flight directories under ``src`` (or ``src`` itself if it holds a smoother log), sorted."""
     if not os.path.isdir(src):
-        raise LogFormatError(f"{src}: missing directory")
+        problem = not_a_file(src, "missing directory")
+        raise LogFormatError(f"{src}: {problem or 'a file, not a directory of flights'}")
     if os.path.exists(os.path.join(src, SMOOTHER_FILE)):
         return [src]
     found = sorted(
@@ -301,7 +304,7 @@ def _flight(flight_dir, cols: StanfordColumns, cfg: ImportConfig, rate_hz, part_
             control_times=ct.field(c, "t"), valid=valid, accel=sm.field(s, "a") if "a" in s.fields else None,
             control_names=control_names(cols), rate_hz=rate_hz, part_s=part_s, min_part_s=min_part_s, config=cfg,
             source=name, maneuver=maneuver_of(flight_dir, cfg), where=RowNames(sm.where, ct.where),
-            trim_uncovered=skip, names=FLAGS)
+            trim_uncovered=skip, names=FLAGS, origin=flight_dir)
     except TrajectoryError as e:  # the pipeline names rows as file:line (``where``): a log format problem
         raise LogFormatError(str(e)) from None
     rep.skipped = [list(x) for x in sm.skipped + ct.skipped]

@@ -40,15 +40,16 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from helijax import outputs
-from helijax.data import pipeline, trajectory
+from helijax.data import consistency, pipeline, trajectory
 from helijax.data.dataset import Parts, save_dataset
 from helijax.data.trajectory import MAX_ABS_VALUE, FlightReport, ImportReport, RowNames, TrajectoryConfig
-from helijax.errors import HelijaxError
+from helijax.errors import HelijaxError, not_a_file
 
 # The command-line flag of each setting, so that messages name what the user typed.
 FLAGS = {"rate_hz": "--rate", "part_s": "--part-seconds", "min_part_s": "--min-part-seconds", "start": "--start",
          "idle_skip_s": "--idle-seconds", "state_rate_hz": "--state-rate", "stream_gap_factor": "--gap-factor",
-         "velocity_frame": "--frames auto to use", "rate_frame": "--frames auto to use"}
+         "velocity_frame": "--frames auto to use", "rate_frame": "--frames auto to use",
+         "accept_inconsistent": "--accept-inconsistent"}
 
 
 class LogFormatError(HelijaxError, ValueError):
@@ -258,6 +259,11 @@ class LogFlight:
     mapping: Mapping[str, str] = dataclasses.field(default_factory=dict)
     warnings: tuple[str, ...] = ()
     skipped: tuple = ()
+    # How the log labels each quantity's unit (section -> (unit, {unit: SI value})) and other readings the front
+    # end can build (section -> {reading: (state key, thunk -> Stream, what the log says instead)}), for the
+    # consistency check.
+    units: Mapping = dataclasses.field(default_factory=dict)
+    alternatives: Mapping = dataclasses.field(default_factory=dict)
 
 
 def flight_config(config: LogConfig, control_t_M=None) -> LogConfig:
@@ -303,6 +309,11 @@ def flight_parts(fl: LogFlight, *, rate_hz: float, part_s: float, min_part_s: fl
     u = streams["u"].select(valid_u)  # controls the log marks invalid are not held (their states go stale)
     cfg = flight_config(config, u.t)
     gap = config.stream_gap_factor
+    for k in "rqvwu":
+        clock = consistency.clock_problem(streams[k].t, cfg.state_rate_hz, (cfg.min_log_rate_hz,
+                                          cfg.max_log_rate_hz), streams[k].name, fl.units)
+        if clock:
+            raise LogFormatError(f"{fl.file}: {clock}")
     t_N = state_clock([streams[k] for k in "rqvw"], 1.0 / cfg.state_rate_hz, gap, fl.file)
     arrays, valid_N = {}, np.ones(t_N.shape[0], bool)
     for k in "rqvw":
@@ -314,7 +325,8 @@ def flight_parts(fl: LogFlight, *, rate_hz: float, part_s: float, min_part_s: fl
             t_N, arrays["r"], arrays["q"], arrays["v"], arrays["w"], u.x, control_times=u.t, valid=valid_N,
             control_names=fl.control_names, rate_hz=rate_hz, part_s=part_s, min_part_s=min_part_s,
             config=_frames(cfg, fl),
-            source=fl.name, maneuver=fl.maneuver, where=where, trim_uncovered=True, names=FLAGS)
+            source=fl.name, maneuver=fl.maneuver, where=where, trim_uncovered=True, names=FLAGS, origin=fl.file,
+            units=fl.units, alternatives=_on_clock(fl.alternatives, t_N))
     except trajectory.TrajectoryError as e:
         raise LogFormatError(str(e)) from None
     rep.skipped = skipped
@@ -330,13 +342,20 @@ def flight_parts(fl: LogFlight, *, rate_hz: float, part_s: float, min_part_s: fl
 # --------------------------------------------------------------------------- files and datasets
 
 
+def _on_clock(alternatives: Mapping, t_N) -> dict:
+    """A front end's other readings of a quantity (thunks of streams) as thunks of rows on the state clock."""
+    return {section: {name: (key, lambda key=key, make=make: resample(make(), t_N, quaternion=key == "q")[0], label)
+                      for name, (key, make, label) in options.items()}
+            for section, options in alternatives.items()}
+
+
 def find_logs(src, suffixes: Sequence[str], what: str) -> list[str]:
     """``src`` itself, or the files under the directory ``src`` ending in one of ``suffixes`` (any case), sorted."""
     src = os.fspath(src)
     if os.path.isfile(src):
         return [src]
     if not os.path.isdir(src):
-        raise LogFormatError(f"{src}: no such file or directory")
+        raise LogFormatError(f"{src}: {not_a_file(src, 'no such file or directory')}")
     found = sorted(os.path.join(src, f) for f in os.listdir(src)
                    if f.lower().endswith(tuple(s.lower() for s in suffixes)) and os.path.isfile(os.path.join(src, f)))
     if not found:
@@ -386,8 +405,9 @@ def write_dataset(parts: Parts, report: ImportReport, src: str, out, overwrite: 
 
 def read_head(path: str, size: int) -> bytes:
     """The first ``size`` bytes of a log file; a missing or empty file is one line naming it."""
-    if not os.path.isfile(path):
-        raise LogFormatError(f"{path}: missing file")
+    problem = not_a_file(path)
+    if problem:
+        raise LogFormatError(f"{path}: {problem}")
     with open(path, "rb") as fh:
         head = fh.read(size)
     if not head:

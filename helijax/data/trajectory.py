@@ -36,7 +36,7 @@ import numpy as np
 
 from helijax import dynamics, rotations
 from helijax.configs import PROTOCOL
-from helijax.data import pipeline
+from helijax.data import consistency, pipeline
 from helijax.data.dataset import ARRAY_FIELDS, Parts, default_control_names, field_size
 from helijax.errors import HelijaxError
 
@@ -77,6 +77,14 @@ class TrajectoryConfig:
     velocity_frame: str = "world"  # frame of the logged v: world (NED) | body | auto (follow the evidence)
     rate_frame: str = "body"  # frame of the logged ω: body (Eq. 1, a gyro's) | world | auto
     frame_ratio: float = 2.0  # evidence for the other frame must fit this many times better to warn/choose
+    # The kinematic checks (helijax.data.consistency): ṙ against v and q̇ against ω on the kept rows. Good logs
+    # give residuals of 0.001-0.05 (data_specs/logs.md); a unit or frame mislabel gives 0.3-3.
+    consistency_max_residual: float = 0.2  # relative residual above which a log is refused as inconsistent
+    consistency_good_residual: float = 0.05  # a named cause (frame, unit) must fit this well; --frames auto too
+    consistency_scale_tol: float = 0.05  # a best-fit factor further than this from 1 (relative) is a unit error
+    min_log_rate_hz: float = 0.5  # Hz, a logged quantity sampled slower than this: its time unit is wrong
+    max_log_rate_hz: float = 20000.0  # Hz, faster than any flight log's states: its time unit is wrong
+    accept_inconsistent: bool = False  # import a log that fails the checks anyway (recorded in the report)
     # Start rule (data_specs/stanford.md): "auto" drops a leading stretch only where the vehicle is
     # demonstrably at rest, so a log that starts in the air (or hovering) keeps its start; "ground" is the
     # Stanford protocol (idle, then a take-off rule); "airborne" drops nothing.
@@ -208,15 +216,19 @@ def frame_evidence(q_T4, r_T3, v_T3, w_T3, a_T3, dt) -> dict:
 
 
 def choose_frame(kind: str, setting: str, evidence: dict, ratio: float,
-                 names: Mapping[str, str] = {}) -> tuple[str, str]:  # noqa: B006 (read only)
-    """The frame to use for ``kind`` ('v' or 'w') and a warning when the evidence disagrees."""
+                 names: Mapping[str, str] = {}, max_residual: float = np.inf) -> tuple[str, str]:  # noqa: B006
+    """The frame to use for ``kind`` ('v' or 'w') and a warning when the evidence disagrees.
+
+    A configured frame whose residual is above ``max_residual`` gets no warning here: the
+    consistency check (:mod:`helijax.data.consistency`) refuses it with the cause and the fix.
+    """
     fits = {f: evidence[f"{kind}_{f}"] for f in ("world", "body")}
     best = min(fits, key=fits.get)
     other = "body" if best == "world" else "world"
     decisive = fits[other] > ratio * fits[best]
     if setting == "auto":
         return best, ""
-    if decisive and best != setting:
+    if decisive and best != setting and fits[setting] <= max_residual:
         flag = _setting(names, "velocity_frame" if kind == "v" else "rate_frame")
         return setting, (f"evidence points to {best}-frame {kind} (residual {fits[best]:.3g} vs "
                          f"{fits[setting]:.3g} for {setting}); used {setting} as configured, rerun with {flag} {best}")
@@ -391,6 +403,7 @@ class FlightReport:
     velocity_frame: str = ""
     rate_frame: str = ""
     warnings: list = dataclasses.field(default_factory=list)
+    inconsistent: list = dataclasses.field(default_factory=list)  # failed kinematic checks, accepted on request
     control_names: list = dataclasses.field(default_factory=list)
     control_min: list = dataclasses.field(default_factory=list)
     control_max: list = dataclasses.field(default_factory=list)
@@ -484,7 +497,8 @@ def _require(ok: bool, key: str, value, what: str, names: Mapping[str, str]) -> 
 
 
 # config fields that must be > 0 (every other number must be finite and >= 0)
-_POSITIVE = ("state_rate_hz", "gap_threshold_s", "control_max_age_s", "frame_ratio")
+_POSITIVE = ("state_rate_hz", "gap_threshold_s", "control_max_age_s", "frame_ratio", "consistency_max_residual",
+             "consistency_good_residual", "consistency_scale_tol", "min_log_rate_hz", "max_log_rate_hz")
 
 
 def check_settings(rate_hz: float, part_s: float, min_part_s: float, config: TrajectoryConfig,
@@ -503,6 +517,10 @@ def check_settings(rate_hz: float, part_s: float, min_part_s: float, config: Tra
             _require(np.isfinite(x) and (x > 0 if positive else x >= 0), f.name, value,
                      "a finite number " + ("> 0" if positive else ">= 0"), names)
     step = 1.0 / config.state_rate_hz
+    _require(config.max_log_rate_hz > config.min_log_rate_hz, "max_log_rate_hz", config.max_log_rate_hz,
+             f"above min_log_rate_hz ({config.min_log_rate_hz:g} Hz)", names)
+    _require(isinstance(config.accept_inconsistent, bool), "accept_inconsistent", config.accept_inconsistent,
+             "True or False", names)
     _require(config.gap_threshold_s > step, "gap_threshold_s", config.gap_threshold_s,
              f"longer than the {step:g} s state step (every step would be a gap)", names)
     rate, part, min_part = _number(rate_hz), _number(part_s), _number(min_part_s)
@@ -643,9 +661,53 @@ def _frames(rep: FlightReport, segs, dt, cfg: TrajectoryConfig, names) -> None:
         rep.rate_frame = cfg.rate_frame if cfg.rate_frame != "auto" else "body"
         return
     rep.evidence = {k: float(np.average([e[k] for e in evs], weights=weights)) for k in evs[0]}
-    rep.velocity_frame, warn_v = choose_frame("v", cfg.velocity_frame, rep.evidence, cfg.frame_ratio, names)
-    rep.rate_frame, warn_w = choose_frame("w", cfg.rate_frame, rep.evidence, cfg.frame_ratio, names)
+    top = cfg.consistency_max_residual
+    rep.velocity_frame, warn_v = choose_frame("v", cfg.velocity_frame, rep.evidence, cfg.frame_ratio, names, top)
+    rep.rate_frame, warn_w = choose_frame("w", cfg.rate_frame, rep.evidence, cfg.frame_ratio, names, top)
     rep.warnings += [w for w in (warn_v, warn_w) if w]
+
+
+def kinematics(segs, dt: float) -> consistency.Kinematics:
+    """Both sides of Eq. 1's kinematic rows on the rows of ``segs`` long enough for the checks, concatenated."""
+    keep = [s for s in segs if len(s[0]) >= MIN_EVIDENCE_ROWS]
+    cat = lambda blocks: np.concatenate(blocks, axis=0) if blocks else np.zeros((0, 3))  # noqa: E731
+    r_dot, vw, vb, wq, wb, ww = [], [], [], [], [], []
+    for _, r, q, v, w, _ in keep:
+        r_dot.append(central(r, dt))
+        vw.append(np.asarray(v, np.float64))
+        vb.append(rotate_rows(q, v))
+        wq.append(consistency.body_rates_from_q(q, central(q, dt)))
+        wb.append(np.asarray(w, np.float64))
+        ww.append(rotate_rows_inverse(q, w))
+    return consistency.Kinematics(cat(r_dot), {"world": cat(vw), "body": cat(vb)}, cat(wq),
+                                  {"body": cat(wb), "world": cat(ww)})
+
+
+class InconsistentLogError(TrajectoryError):
+    """A log whose quantities disagree with each other (a unit, a frame or the time column is mislabelled)."""
+
+
+def _consistency(rep: FlightReport, segs, rebuild, cfg: TrajectoryConfig, names, origin: str, units,
+                 alternatives) -> None:
+    """Refuse a flight whose kinematics disagree (naming the cause and fix), unless ``accept_inconsistent``."""
+    dt = 1.0 / cfg.state_rate_hz
+    kin = kinematics(segs, dt)
+    if kin.r_dot.shape[0] == 0:
+        return
+    flag = {k: f"rerun with {_setting(names, key)}" for k, key in (("v", "velocity_frame"), ("w", "rate_frame"))}
+    auto = tuple(k for k, f in (("v", cfg.velocity_frame), ("w", cfg.rate_frame)) if f == "auto")
+    lim = consistency.Limits(cfg.consistency_max_residual, cfg.consistency_scale_tol, cfg.consistency_good_residual,
+                             flag, auto)
+    found = consistency.check(kin, rep.velocity_frame, rep.rate_frame, units, alternatives, lim,
+                              lambda repl: kinematics(rebuild(repl), dt), rep.evidence)
+    if not found:
+        return
+    if not cfg.accept_inconsistent:
+        accept = _setting(names, "accept_inconsistent")
+        raise InconsistentLogError(f"{origin}: {found[0].message}; if the log really disagrees with itself, pass "
+                                   f"{accept}")
+    rep.inconsistent = [p.message for p in found]
+    rep.warnings += [f"accepted as inconsistent: {p.message}" for p in found]
 
 
 def _cut(rep: FlightReport, seg, t0: float, t_c, u_c, cfg: TrajectoryConfig, rate_hz: float,
@@ -685,7 +747,9 @@ def from_trajectory(t, r, q, v, w, u, *, control_times=None, valid=None, accel=N
                     min_part_s: float = MIN_PART_S, config: TrajectoryConfig = TrajectoryConfig(),
                     source: str = "trajectory", maneuver: str | None = None, where: RowNames | None = None,
                     trim_uncovered: bool = False,
-                    names: Mapping[str, str] = {}) -> tuple[Parts, FlightReport]:  # noqa: B006 (read only)
+                    names: Mapping[str, str] = {},  # noqa: B006 (read only)
+                    origin: str | None = None, units: consistency.Units = {},  # noqa: B006
+                    alternatives: consistency.Alternatives = {}) -> tuple[Parts, FlightReport]:  # noqa: B006
     """Any logged flight -> parts at ``rate_hz`` with f̃ (Eq. 1 inverse) and body-frame v, ω.
 
     Args:
@@ -704,6 +768,9 @@ def from_trajectory(t, r, q, v, w, u, *, control_times=None, valid=None, accel=N
       where: names rows in messages (e.g. ``file:line``); trim_uncovered: trim states
         the controls do not cover instead of failing.
       names: what the caller's users call each setting (CLI flags), for messages.
+      origin: names the flight's file in messages (default ``source``).
+      units, alternatives: how the front end labelled each quantity's unit and which other readings of it
+        it can build, so that a failed consistency check names the likely cause (:mod:`consistency`).
     Returns:
       ``(parts, report)``; ``parts.t`` is time since ``t[0]``.
     """
@@ -719,9 +786,21 @@ def from_trajectory(t, r, q, v, w, u, *, control_times=None, valid=None, accel=N
     if t.shape[0] == 0:
         rep.no_part_reason = "no rows"
         return _stack([], rate_hz, names_c), rep
+    origin = origin or source
+    clock = consistency.clock_problem(t, config.state_rate_hz, (config.min_log_rate_hz, config.max_log_rate_hz),
+                                      "state", units)
+    if clock:
+        raise InconsistentLogError(f"{origin}: {clock}")
     reason_N = _select_rows(t, r, v, w, u, t_c, valid, config, where, trim_uncovered, rep)
     segs = _continuous_segments(t, r, q, v, w, accel, reason_N == 0, config, rep)
     _frames(rep, segs, 1.0 / config.state_rate_hz, config, names)
+
+    def rebuild(replaced: dict):
+        arr = {"r": r, "q": q, "v": v, "w": w, **{k: np.asarray(x, np.float64) for k, x in replaced.items()}}
+        return _continuous_segments(t, arr["r"], arr["q"], arr["v"], arr["w"], None, reason_N == 0, config,
+                                    FlightReport(name="", maneuver=""))
+
+    _consistency(rep, segs, rebuild, config, names, origin, units, alternatives)
     pieces = [p for seg in segs for p in _cut(rep, seg, t[0], t_c, u, config, rate_hz, part_s, min_part_s)]
     if not pieces:
         why = "no valid row" if not np.any(reason_N == 0) else "no piece long enough for a part"

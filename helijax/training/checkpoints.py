@@ -91,6 +91,9 @@ class Checkpoints:
             raise HelijaxError(f"{run_json}: unreadable ({e}); cannot tell which run these checkpoints belong "
                                "to, so they cannot be resumed") from None
         diff = identity_difference(old, self.identity)
+        if old.get("model") != self.identity.get("model"):
+            raise HelijaxError(f"{self.directory}: this run is {old.get('model')}, not {self.identity.get('model')}; "
+                               "refusing to resume it as another model")
         if diff:
             shown = ", ".join(f"{k} ({_get(old, k)!r} -> {_get(self.identity, k)!r})" for k in diff[:4])
             raise HelijaxError(f"{self.directory} holds a different run; refusing to resume it: differs in "
