@@ -174,15 +174,6 @@ def load_run(directory) -> tuple[models.ModelSpec, object, dict]:
     npz = inside_run(directory, meta.get("arrays", PARAMS_NPZ), path, "arrays")
     if not os.path.isfile(npz):
         raise HelijaxError(f"{npz}: missing (the run's parameters)")
-    recorded = meta.get("params_sha256")
-    if recorded is not None:
-        if file_hash(npz) != recorded:
-            raise HelijaxError(f"{npz}: does not match the params_sha256 recorded in {path} (the parameters were "
-                               "replaced or damaged after the fit; refit the run)")
-        if meta.get("run_sha256") != identity_hash(meta):
-            raise HelijaxError(f"{path}: edited after the fit: one of {', '.join(IDENTITY_FIELDS)} no longer matches "
-                               "its run_sha256 (an edited horizon, rate or control list would read the parameters "
-                               "on other windows; refit the run)")
     spec = models.get(meta["model"])
     arrays = read_arrays(npz)
     _check_finite(npz, arrays)
@@ -209,4 +200,14 @@ def load_run(directory) -> tuple[models.ModelSpec, object, dict]:
     if controls is not None and (not isinstance(controls, list) or len(controls) != spec.num_controls(params)):
         raise HelijaxError(f"{path}: controls {controls!r} disagree with the parameters "
                            f"({spec.num_controls(params)} control channels)")
+    # last, so that a shape, lag or finiteness problem is named as such
+    recorded = meta.get("params_sha256")
+    if recorded is not None:
+        if file_hash(npz) != recorded:
+            raise HelijaxError(f"{npz}: does not match the params_sha256 recorded in {path} (the parameters were "
+                               "replaced or damaged after the fit; refit the run)")
+        if meta.get("run_sha256") != identity_hash(meta):
+            raise HelijaxError(f"{path}: edited after the fit: one of {', '.join(IDENTITY_FIELDS)} no longer matches "
+                               "its run_sha256 (an edited horizon, rate or control list would read the parameters "
+                               "on other windows; refit the run)")
     return spec, params, meta

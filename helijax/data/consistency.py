@@ -8,7 +8,7 @@ to hundreds of m/s². :func:`check` measures, on the rows a flight keeps
 (concatenated over its continuous segments):
 
 * ``v``: ṙ against v in the frame used (world, or body rotated by C12);
-* ``w``: the body rates implied by q̇, ``2 vec(q̄ ⊗ q̇)``, against ω in the frame used;
+* ``w``: the body rates implied by q̇ against ω in the frame used;
 * the best-fit scale of each (ṙ ≈ k v, ω_q ≈ k ω): a factor away from 1 with a good
   scaled fit is a unit error (0.3048 ft/m, 57.3 deg/rad, 1000 ms/s, 3.6 km/h ...).
 
@@ -20,7 +20,10 @@ build the quantity another way (``alternatives``: another unit of an Euler
 attitude, another quaternion order or world frame), each is tried and the best
 is named. Residuals are relative, ``median ‖a − b‖ / max(median ‖b‖, floor)``:
 medians so a few outliers (a seam, a smoother spike) cannot outvote the flight,
-a floor so a hovering log's sensor noise is not mistaken for disagreement.
+a floor so a hovering log's sensor noise is not mistaken for disagreement; and
+both sides are window means over ``consistency_baseline_s`` (the increment of r
+or q against the integral of v or ω: :func:`helijax.data.trajectory.kinematics`),
+so a noisy position or attitude estimate is not differenced over one step.
 
 Axis legend: T rows kept (all segments), N rows of the state clock.
 """
@@ -89,8 +92,9 @@ class Kinematics:
         return residual(self.w_body[frame], self.w_q, RATE_FLOOR_RADPS)
 
 
-# section -> {another reading: (state key 'r'|'q'|'v'|'w', thunk -> [N, k] rows, what the log says instead)}
-Alternatives = Mapping[str, Mapping[str, tuple[str, Callable[[], np.ndarray], str]]]
+# section -> {another reading: (state key 'r'|'q'|'v'|'w', thunk -> [N, k] rows, what the log says instead,
+#             the frame of v or ω under that reading, 'world' | 'body', or None: the frames used)}
+Alternatives = Mapping[str, Mapping[str, tuple[str, Callable[[], np.ndarray], str, str | None]]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,8 +151,8 @@ def _alternatives(sections, alternatives: Alternatives, rebuild, fit) -> tuple[s
     """
     tried = []
     for section in sections:
-        for option, (key, thunk, labelled) in alternatives.get(section, {}).items():
-            tried.append((fit(rebuild({key: thunk()})), f"[{section}] looks like {option} labelled {labelled}"))
+        for option, (key, thunk, labelled, frame) in alternatives.get(section, {}).items():
+            tried.append((fit(rebuild({key: thunk()}), frame), f"[{section}] looks like {option} labelled {labelled}"))
     if not tried:
         return None
     best = min(v for v, _ in tried)
@@ -159,8 +163,8 @@ def check(kin: Kinematics, velocity_frame: str, rate_frame: str, units: Units, a
           lim: Limits, rebuild: Callable[[dict], Kinematics], evidence: dict) -> list[Problem]:
     """Every failed kinematic check of a flight (empty: the log agrees with itself); fills ``evidence``."""
     problems = []
-    v_fit = lambda kn: min(kn.v_fit("world"), kn.v_fit("body"))  # noqa: E731
-    w_fit = lambda kn: min(kn.w_fit("body"), kn.w_fit("world"))  # noqa: E731
+    v_fit = lambda kn, f: kn.v_fit(f or velocity_frame)  # noqa: E731
+    w_fit = lambda kn, f: kn.w_fit(f or rate_frame)  # noqa: E731
     for kind, frame, other, sides, sections in (
             ("v", velocity_frame, "body" if velocity_frame == "world" else "world", ("position", "velocity"),
              ("velocity", "position")),

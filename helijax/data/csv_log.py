@@ -440,8 +440,8 @@ def _units(cmap: ColumnMap) -> dict:
 def _alternatives(table: Table, cmap: ColumnMap, got: dict, t_R) -> dict:
     """Other readings of each section's cells (another frame, Euler unit or quaternion order), built on demand.
 
-    ``section -> {reading: (state key, thunk -> Stream, what the map says instead)}``; the consistency
-    check tries them only when a check fails, to name the likely mislabel.
+    ``section -> {reading: (state key, thunk -> Stream, what the map says instead, frame or None)}``; the
+    consistency check tries them only when a check fails, to name the likely mislabel.
     """
     att = cmap.attitude.frame
 
@@ -451,23 +451,23 @@ def _alternatives(table: Table, cmap: ColumnMap, got: dict, t_R) -> dict:
     def vector(section, key, frames):
         qty = getattr(cmap, section)
         raw = got[section][1] * qty.scale
-        return {f"frame {f}": (key, stream(section, lambda f=f: _world_or_body(raw, f, att)[0]), f"frame {qty.frame}")
-                for f in frames if f != qty.frame}
+        return {f"frame {f}": (key, stream(section, lambda f=f: _world_or_body(raw, f, att)[0]), f"frame {qty.frame}",
+                               "body" if f == "body" else "world") for f in frames if f != qty.frame}
 
     raw_q, pos = got["attitude"][1], cmap.position
     attitude = {f"frame {f}": ("q", stream("attitude", lambda f=f: _quaternions(
-        cmap, raw_q, f, cmap.attitude.scale, cmap.order)), f"frame {att}") for f in WORLD_FRAMES if f != att}
+        cmap, raw_q, f, cmap.attitude.scale, cmap.order)), f"frame {att}", None) for f in WORLD_FRAMES if f != att}
     if cmap.attitude_kind == "euler":
         attitude.update({u: ("q", stream("attitude", lambda s=s: _quaternions(cmap, raw_q, att, s, "")),
-                             cmap.attitude.unit) for u, s in ANGLE_UNITS.items() if u != cmap.attitude.unit})
+                             cmap.attitude.unit, None) for u, s in ANGLE_UNITS.items() if u != cmap.attitude.unit})
     else:
         other = "xyzw" if cmap.order == "wxyz" else "wxyz"
         attitude[f"order {other}"] = ("q", stream("attitude", lambda: _quaternions(cmap, raw_q, att, 1.0, other)),
-                                      f"order {cmap.order}")
+                                      f"order {cmap.order}", None)
     return {
         "velocity": vector("velocity", "v", WORLD_FRAMES + ("body",)),
         "position": {f"frame {f}": ("r", stream("position", lambda f=f: _position(cmap, got["position"][1], f)),
-                                    f"frame {pos.frame}") for f in WORLD_FRAMES if f != pos.frame},
+                                    f"frame {pos.frame}", None) for f in WORLD_FRAMES if f != pos.frame},
         "attitude": attitude,
         "rates": vector("rates", "w", ("body",) + WORLD_FRAMES),
     }

@@ -260,7 +260,7 @@ class LogFlight:
     warnings: tuple[str, ...] = ()
     skipped: tuple = ()
     # How the log labels each quantity's unit (section -> (unit, {unit: SI value})) and other readings the front
-    # end can build (section -> {reading: (state key, thunk -> Stream, what the log says instead)}), for the
+    # end can build (section -> {reading: (state key, thunk -> Stream, what the log says instead, frame)}), for the
     # consistency check.
     units: Mapping = dataclasses.field(default_factory=dict)
     alternatives: Mapping = dataclasses.field(default_factory=dict)
@@ -344,8 +344,8 @@ def flight_parts(fl: LogFlight, *, rate_hz: float, part_s: float, min_part_s: fl
 
 def _on_clock(alternatives: Mapping, t_N) -> dict:
     """A front end's other readings of a quantity (thunks of streams) as thunks of rows on the state clock."""
-    return {section: {name: (key, lambda key=key, make=make: resample(make(), t_N, quaternion=key == "q")[0], label)
-                      for name, (key, make, label) in options.items()}
+    return {section: {name: (key, lambda key=key, make=make: resample(make(), t_N, quaternion=key == "q")[0], label,
+                             frame) for name, (key, make, label, frame) in options.items()}
             for section, options in alternatives.items()}
 
 

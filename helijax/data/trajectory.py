@@ -82,6 +82,7 @@ class TrajectoryConfig:
     consistency_max_residual: float = 0.2  # relative residual above which a log is refused as inconsistent
     consistency_good_residual: float = 0.05  # a named cause (frame, unit) must fit this well; --frames auto too
     consistency_scale_tol: float = 0.05  # a best-fit factor further than this from 1 (relative) is a unit error
+    consistency_baseline_s: float = 0.1  # s, r and q are differenced over windows this long (noise / length)
     min_log_rate_hz: float = 0.5  # Hz, a logged quantity sampled slower than this: its time unit is wrong
     max_log_rate_hz: float = 20000.0  # Hz, faster than any flight log's states: its time unit is wrong
     accept_inconsistent: bool = False  # import a log that fails the checks anyway (recorded in the report)
@@ -498,7 +499,8 @@ def _require(ok: bool, key: str, value, what: str, names: Mapping[str, str]) -> 
 
 # config fields that must be > 0 (every other number must be finite and >= 0)
 _POSITIVE = ("state_rate_hz", "gap_threshold_s", "control_max_age_s", "frame_ratio", "consistency_max_residual",
-             "consistency_good_residual", "consistency_scale_tol", "min_log_rate_hz", "max_log_rate_hz")
+             "consistency_good_residual", "consistency_scale_tol", "consistency_baseline_s", "min_log_rate_hz",
+             "max_log_rate_hz")
 
 
 def check_settings(rate_hz: float, part_s: float, min_part_s: float, config: TrajectoryConfig,
@@ -667,18 +669,33 @@ def _frames(rep: FlightReport, segs, dt, cfg: TrajectoryConfig, names) -> None:
     rep.warnings += [w for w in (warn_v, warn_w) if w]
 
 
-def kinematics(segs, dt: float) -> consistency.Kinematics:
-    """Both sides of Eq. 1's kinematic rows on the rows of ``segs`` long enough for the checks, concatenated."""
-    keep = [s for s in segs if len(s[0]) >= MIN_EVIDENCE_ROWS]
+def _window_mean(x_TK, m: int) -> np.ndarray:
+    """Mean of ``x`` over each window of ``2m`` steps (trapezoid rule), ``[T − 2m, K]``: ∫ x dt / (2m dt)."""
+    x = np.asarray(x_TK, np.float64)
+    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(0.5 * (x[1:] + x[:-1]), axis=0)])
+    return (c[2 * m:] - c[:-2 * m]) / (2 * m)
+
+
+def kinematics(segs, dt: float, baseline_s: float) -> consistency.Kinematics:
+    """Both sides of Eq. 1's kinematic rows on the rows of ``segs`` long enough for the checks, concatenated.
+
+    Each side is averaged over windows of ``baseline_s`` rather than differenced over one step: the
+    increment of r (of q) over the window against the integral of v (of ω), so that the noise a
+    position or attitude estimate carries is divided by the window's length instead of by 2 dt.
+    """
+    m = max(1, int(round(0.5 * baseline_s / dt)))
+    keep = [s for s in segs if len(s[0]) >= max(MIN_EVIDENCE_ROWS, 2 * m + 1)]
     cat = lambda blocks: np.concatenate(blocks, axis=0) if blocks else np.zeros((0, 3))  # noqa: E731
     r_dot, vw, vb, wq, wb, ww = [], [], [], [], [], []
     for _, r, q, v, w, _ in keep:
-        r_dot.append(central(r, dt))
-        vw.append(np.asarray(v, np.float64))
-        vb.append(rotate_rows(q, v))
-        wq.append(consistency.body_rates_from_q(q, central(q, dt)))
-        wb.append(np.asarray(w, np.float64))
-        ww.append(rotate_rows_inverse(q, w))
+        r = np.asarray(r, np.float64)
+        r_dot.append((r[2 * m:] - r[:-2 * m]) / (2 * m * dt))
+        vw.append(_window_mean(v, m))
+        vb.append(_window_mean(rotate_rows(q, v), m))
+        step = bucketed(rotations.multiply, bucketed(rotations.conjugate, q[:-2 * m]), q[2 * m:])
+        wq.append(bucketed(rotations.to_rotation_vector, step) / (2 * m * dt))
+        wb.append(_window_mean(w, m))
+        ww.append(_window_mean(rotate_rows_inverse(q, w), m))
     return consistency.Kinematics(cat(r_dot), {"world": cat(vw), "body": cat(vb)}, cat(wq),
                                   {"body": cat(wb), "world": cat(ww)})
 
@@ -691,7 +708,7 @@ def _consistency(rep: FlightReport, segs, rebuild, cfg: TrajectoryConfig, names,
                  alternatives) -> None:
     """Refuse a flight whose kinematics disagree (naming the cause and fix), unless ``accept_inconsistent``."""
     dt = 1.0 / cfg.state_rate_hz
-    kin = kinematics(segs, dt)
+    kin = kinematics(segs, dt, cfg.consistency_baseline_s)
     if kin.r_dot.shape[0] == 0:
         return
     flag = {k: f"rerun with {_setting(names, key)}" for k, key in (("v", "velocity_frame"), ("w", "rate_frame"))}
@@ -699,7 +716,7 @@ def _consistency(rep: FlightReport, segs, rebuild, cfg: TrajectoryConfig, names,
     lim = consistency.Limits(cfg.consistency_max_residual, cfg.consistency_scale_tol, cfg.consistency_good_residual,
                              flag, auto)
     found = consistency.check(kin, rep.velocity_frame, rep.rate_frame, units, alternatives, lim,
-                              lambda repl: kinematics(rebuild(repl), dt), rep.evidence)
+                              lambda repl: kinematics(rebuild(repl), dt, cfg.consistency_baseline_s), rep.evidence)
     if not found:
         return
     if not cfg.accept_inconsistent:
