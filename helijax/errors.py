@@ -1,5 +1,8 @@
 """The project's user-facing errors: the CLI prints their message on one line and exits 2."""
 
+import os
+import stat
+
 
 class HelijaxError(Exception):
     """Bad input a user can fix (a file, a line, a value); never a bug in helijax."""
@@ -10,9 +13,6 @@ def not_a_file(path, missing: str = "missing file") -> str:
 
     Checked before opening, so a FIFO never blocks the reader and a device is never read.
     """
-    import os
-    import stat
-
     try:
         mode = os.stat(path).st_mode
     except FileNotFoundError:

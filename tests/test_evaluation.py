@@ -83,8 +83,12 @@ def test_improvement_over_linear_accel():
 
 def test_write_metrics_is_strict_json(tmp_path):
     metrics = evaluation.with_improvement(_two_models())
-    metrics["relu-net"]["rms"]["fv_x"] = float("nan")  # a bad number must not produce invalid JSON
+    metrics["relu-net"]["rms"]["fv_x"] = float("nan")  # a non-finite metric is an error, never a result
     path = tmp_path / "sub" / "metrics.json"
+    with pytest.raises(HelijaxError, match=r"metric relu-net\.rms\.fv_x = nan is not finite"):
+        evaluation.write_metrics(path, metrics)
+    assert not path.exists()
+    metrics["relu-net"]["rms"]["fv_x"] = None  # undefined (e.g. a constant target) is null
     evaluation.write_metrics(path, metrics)
     back = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
     assert back["relu-net"]["rms"]["fv_x"] is None

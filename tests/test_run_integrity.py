@@ -336,3 +336,36 @@ def test_fit_names_an_empty_split_and_the_base_fallback(toy_parts, tmp_path, cap
     assert rc == 0 and "the val split is empty: it got 0 of the 2 parts" in err
     assert "--base auto chooses each head's base on the validation split, which is empty" in err
     assert "falls back to quadratic-lag" in err
+
+
+def test_an_unwritable_checkpoint_folder_is_one_line_keeping_the_last_step(tmp_path, monkeypatch):
+    """(Root ignores permissions, so the refusal orbax meets on a read-only folder is injected.)"""
+    ckpt = Checkpoints(tmp_path, {"model": "relu-net"}, max_to_keep=3, resume=False)
+    ckpt.save(50, {"w": np.zeros(2, np.float32)}, [])
+
+    def denied(*args, **kwargs):
+        raise ValueError("save failed") from PermissionError(13, "Permission denied", str(tmp_path / "100"))
+
+    monkeypatch.setattr(ckpt.manager, "save", denied)
+    with pytest.raises(HelijaxError) as e:
+        ckpt.save(100, {"w": np.ones(2, np.float32)}, [])
+    assert str(e.value) == (f"{tmp_path}: cannot write checkpoint step 100 (PermissionError: Permission denied); "
+                            "the last intact checkpoint, step 50, is kept; make the folder writable and rerun with "
+                            "--resume")
+    ckpt.close()
+
+
+def test_resume_over_an_empty_manifest_falls_back_quietly(tmp_path, capfd):
+    """An empty manifest.ocdbt (a write cut off) is skipped before tensorstore reads it from its own threads."""
+    ckpt = Checkpoints(tmp_path, {"model": "relu-net"}, max_to_keep=3, resume=False)
+    for step in (50, 100):
+        ckpt.save(step, {"w": np.full(2, step, np.float32)}, [step])
+    ckpt.close()
+    for f in (tmp_path / "100").rglob("manifest.ocdbt"):
+        f.write_bytes(b"")
+    ckpt = Checkpoints(tmp_path, {"model": "relu-net"}, max_to_keep=3, resume=True)
+    with pytest.warns(UserWarning, match=r"step 100 \(empty 100/.*manifest.ocdbt\)\); resuming from step 50"):
+        step, tree, history = ckpt.restore({"w": np.zeros(2, np.float32)})
+    ckpt.close()
+    assert step == 50 and history == [50] and np.all(np.asarray(tree["w"]) == 50)
+    assert "Traceback" not in capfd.readouterr().err

@@ -106,8 +106,19 @@ class Checkpoints:
         """Save the array pytree ``tree`` and the JSON ``history`` as checkpoint ``step``, atomically."""
         ocp = self._ocp
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), history=ocp.args.JsonSave(history))
-        self.manager.save(int(step), args=args, force=True)
-        self.manager.wait_until_finished()
+        try:
+            with _quiet_absl():
+                self.manager.save(int(step), args=args, force=True)
+                self.manager.wait_until_finished()
+        except Exception as e:  # noqa: BLE001 -- orbax wraps the OSError; anything else is re-raised
+            cause = _os_error(e)
+            if cause is None:
+                raise
+            intact = [s for s in self.manager.all_steps() if s != int(step)]
+            kept = f"the last intact checkpoint, step {max(intact)}, is kept" if intact else "no checkpoint was kept"
+            raise HelijaxError(f"{self.directory}: cannot write checkpoint step {step} ({type(cause).__name__}: "
+                               f"{cause.strerror or cause}); {kept}; make the folder writable and rerun with "
+                               "--resume") from None
 
     def restore(self, like) -> tuple[int, object, list]:
         """``(step, tree, history)`` of the newest readable checkpoint; ``like`` gives shapes and dtypes."""
@@ -115,6 +126,11 @@ class Checkpoints:
         abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), jnp.asarray(a).dtype), like)
         tried, unreadable = [], []
         for step in sorted(self.manager.all_steps(), reverse=True):
+            empty = _empty_store_file(os.path.join(self.directory, str(step)))
+            if empty:  # tensorstore would fail on it from its own threads, printing tracebacks of a closed loop
+                tried.append(f"step {step} (empty {os.path.relpath(empty, self.directory)})")
+                unreadable.append(step)
+                continue
             try:
                 with _quiet_absl():  # orbax logs its own ERROR for a corrupt step; we report it in one line below
                     got = self.manager.restore(step, args=ocp.args.Composite(
@@ -149,6 +165,30 @@ class Checkpoints:
     def close(self) -> None:
         """Finish pending saves and release orbax's background workers."""
         self.manager.close()
+
+
+def _os_error(e: BaseException) -> OSError | None:
+    """The OSError behind ``e`` (itself, or in its chain of causes), or None."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, OSError):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def _empty_store_file(step_dir: str) -> str:
+    """The first empty ``manifest.ocdbt`` or data file of a checkpoint step ('' if none): a truncated write.
+
+    Orbax's own empty markers (``commit_success.txt``, ``_CHECKPOINT_METADATA`` ...) are not store files.
+    """
+    for dirpath, _, files in os.walk(step_dir):
+        for name in files:
+            path = os.path.join(dirpath, name)
+            if (name == "manifest.ocdbt" or os.path.basename(dirpath) == "d") and os.path.getsize(path) == 0:
+                return path
+    return ""
 
 
 def _get(d: dict, dotted: str):
