@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 import helijax
-from helijax import evaluation, outputs, runs
+from helijax import configs, evaluation, outputs, runs
 from helijax.cli import main
+from helijax.commands import fit as fit_command
+from helijax.data import pipeline
 from helijax.data.dataset import save_dataset
 from helijax.errors import HelijaxError
 from helijax.training.checkpoints import Checkpoints
@@ -328,14 +330,14 @@ def test_reproduce_on_data_too_small_for_the_split_says_so_and_writes_nothing(to
     assert "parts are needed" in err and not (tmp_path / "reports").exists()
 
 
-def test_fit_names_an_empty_split_and_the_base_fallback(toy_parts, tmp_path, capsys):
-    save_dataset(toy_parts.select(np.arange(2)), tmp_path / "two")
-    rc = main(["fit", "relu-net", "--data", str(tmp_path / "two"), "--out", str(tmp_path / "r"), "--recipe", "tiny",
-               "--hidden-units", "4", "--steps", "4", "--base", "auto", "--quiet"])
-    err = capsys.readouterr().err
-    assert rc == 0 and "the val split is empty: it got 0 of the 2 parts" in err
-    assert "--base auto chooses each head's base on the validation split, which is empty" in err
-    assert "falls back to quadratic-lag" in err
+def test_fit_names_an_empty_split_and_the_base_fallback(toy_parts):
+    prepared = pipeline.prepare(toy_parts.select(np.arange(2)), 50.0, 0.5, 0)
+    warnings = fit_command._warnings(prepared, configs.tiny_recipe(base="auto"))
+    assert warnings[0] == "the val split is empty: it got 0 of the 2 parts (split 318/152/159 by part; more parts " \
+                          "are needed)"
+    assert warnings[-1] == ("--base auto chooses each head's base on the validation split, which is empty: every "
+                            "head falls back to quadratic-lag")
+    assert not fit_command._warnings(pipeline.prepare(toy_parts, 50.0, 0.5, 0), configs.tiny_recipe(base="auto"))
 
 
 def test_an_unwritable_checkpoint_folder_is_one_line_keeping_the_last_step(tmp_path, monkeypatch):
