@@ -65,7 +65,7 @@ MISLABELS = [
     # angles: an Euler attitude and the rates, each way
     ("euler-rad", "attitude", 'unit = "rad"', 'unit = "deg"', r"\[attitude\] looks like rad labelled deg"),
     ("euler-deg", "attitude", 'unit = "deg"', 'unit = "rad"',
-     r"\[attitude\] looks like deg labelled rad \(q̇ against ω: residual 1\.\d+; read so it would be 0\.000"),
+     r"\[attitude\] looks like deg labelled rad \(q̇ against ω: residual 0\.995; read so it would be 0\.00178\)"),
     ("ned", "rates", 'unit = "rad/s"', 'unit = "deg/s"', r"\[rates\] looks like rad/s labelled deg/s"),
     ("euler-deg", "rates", 'unit = "deg/s"', 'unit = "rad/s"', r"\[rates\] looks like deg/s labelled rad/s"),
     ("ned", "attitude", 'order = "wxyz"', 'order = "xyzw"', r"\[attitude\] looks like order wxyz labelled order xyzw"),
@@ -104,6 +104,16 @@ def test_good_variants_pass_with_small_residuals(logs, tmp_path):
         assert ev["v_residual"] < 1e-3 and ev["w_residual"] < 1e-2, (variant, ev)
         assert abs(ev["v_scale"] - 1) < 1e-3 and abs(ev["w_scale"] - 1) < 1e-2, (variant, ev)
         assert not report.flights[0].inconsistent and not report.flights[0].warnings
+
+
+def test_slow_position_and_attitude_streams_are_no_false_alarm(toy_parts, tmp_path):
+    """r and q at 10 Hz against v and ω at 100 Hz: the interpolation is not read as a mislabel."""
+    cols, toml = csv_columns(toy_flight(toy_parts, 3, idle_s=1.0))
+    write_csv(tmp_path / "toy_003.csv", cols, every={"pos_": 10, "q_": 10})
+    (tmp_path / "map.toml").write_text(toml)
+    _, report = csv_log.import_csv(tmp_path / "toy_003.csv", tmp_path / "map.toml", **QUICK)
+    ev = report.flights[0].evidence
+    assert ev["v_residual"] < 0.02 and ev["w_residual"] < 0.05 and abs(ev["w_scale"] - 1) < 0.03, ev
 
 
 def _cli(*argv) -> int:

@@ -326,7 +326,8 @@ def flight_parts(fl: LogFlight, *, rate_hz: float, part_s: float, min_part_s: fl
             control_names=fl.control_names, rate_hz=rate_hz, part_s=part_s, min_part_s=min_part_s,
             config=_frames(cfg, fl),
             source=fl.name, maneuver=fl.maneuver, where=where, trim_uncovered=True, names=FLAGS, origin=fl.file,
-            units=fl.units, alternatives=_on_clock(fl.alternatives, t_N))
+            units=fl.units, alternatives=_on_clock(fl.alternatives, t_N),
+            stream_steps={k: median_step(streams[k].t) for k in "rqvw"})
     except trajectory.TrajectoryError as e:
         raise LogFormatError(str(e)) from None
     rep.skipped = skipped

@@ -81,7 +81,9 @@ class TrajectoryConfig:
     # give residuals of 0.001-0.05 (data_specs/logs.md); a unit or frame mislabel gives 0.3-3.
     consistency_max_residual: float = 0.2  # relative residual above which a log is refused as inconsistent
     consistency_good_residual: float = 0.05  # a named cause (frame, unit) must fit this well; --frames auto too
-    consistency_scale_tol: float = 0.05  # a best-fit factor further than this from 1 (relative) is a unit error
+    consistency_scale_tol: float = 0.08  # a best-fit factor further than this (relative) from 1 is a unit error:
+    # the closest unit pairs differ by 9.7 % (km/h vs ft/s) and 15 % (kn vs mph); a 5 Hz attitude stream
+    # interpolated onto the clock reads 4.7 % off
     consistency_baseline_s: float = 0.1  # s, r and q are differenced over windows this long (noise / length)
     min_log_rate_hz: float = 0.5  # Hz, a logged quantity sampled slower than this: its time unit is wrong
     max_log_rate_hz: float = 20000.0  # Hz, faster than any flight log's states: its time unit is wrong
@@ -676,15 +678,17 @@ def _window_mean(x_TK, m: int) -> np.ndarray:
     return (c[2 * m:] - c[:-2 * m]) / (2 * m)
 
 
-def kinematics(segs, dt: float, baseline_s: float) -> consistency.Kinematics:
+def kinematics(segs, dt: float, baseline_s: float, baseline_w_s: float | None = None) -> consistency.Kinematics:
     """Both sides of Eq. 1's kinematic rows on the rows of ``segs`` long enough for the checks, concatenated.
 
     Each side is averaged over windows of ``baseline_s`` rather than differenced over one step: the
     increment of r (of q) over the window against the integral of v (of ω), so that the noise a
     position or attitude estimate carries is divided by the window's length instead of by 2 dt.
+    ``baseline_w_s`` (default ``baseline_s``) is the window of q against ω.
     """
     m = max(1, int(round(0.5 * baseline_s / dt)))
-    keep = [s for s in segs if len(s[0]) >= max(MIN_EVIDENCE_ROWS, 2 * m + 1)]
+    mw = max(1, int(round(0.5 * (baseline_s if baseline_w_s is None else baseline_w_s) / dt)))
+    keep = [s for s in segs if len(s[0]) >= max(MIN_EVIDENCE_ROWS, 2 * m + 1, 2 * mw + 1)]
     cat = lambda blocks: np.concatenate(blocks, axis=0) if blocks else np.zeros((0, 3))  # noqa: E731
     r_dot, vw, vb, wq, wb, ww = [], [], [], [], [], []
     for _, r, q, v, w, _ in keep:
@@ -692,10 +696,10 @@ def kinematics(segs, dt: float, baseline_s: float) -> consistency.Kinematics:
         r_dot.append((r[2 * m:] - r[:-2 * m]) / (2 * m * dt))
         vw.append(_window_mean(v, m))
         vb.append(_window_mean(rotate_rows(q, v), m))
-        step = bucketed(rotations.multiply, bucketed(rotations.conjugate, q[:-2 * m]), q[2 * m:])
-        wq.append(bucketed(rotations.to_rotation_vector, step) / (2 * m * dt))
-        wb.append(_window_mean(w, m))
-        ww.append(_window_mean(rotate_rows_inverse(q, w), m))
+        step = bucketed(rotations.multiply, bucketed(rotations.conjugate, q[:-2 * mw]), q[2 * mw:])
+        wq.append(bucketed(rotations.to_rotation_vector, step) / (2 * mw * dt))
+        wb.append(_window_mean(w, mw))
+        ww.append(_window_mean(rotate_rows_inverse(q, w), mw))
     return consistency.Kinematics(cat(r_dot), {"world": cat(vw), "body": cat(vb)}, cat(wq),
                                   {"body": cat(wb), "world": cat(ww)})
 
@@ -704,11 +708,28 @@ class InconsistentLogError(TrajectoryError):
     """A log whose quantities disagree with each other (a unit, a frame or the time column is mislabelled)."""
 
 
+MAX_BASELINE_S = 0.5  # s, the longest window of the checks (a rotation within it must stay below π)
+
+
+def _baselines(cfg: TrajectoryConfig, stream_steps: Mapping[str, float]) -> tuple[float, float]:
+    """The windows of ṙ–v and q̇–ω: ``consistency_baseline_s``, or two steps of the slowest stream involved.
+
+    A stream slower than the state clock is interpolated onto it; differenced within one of its own steps,
+    the interpolation would read as disagreement (a 5 Hz position against a 100 Hz velocity).
+    """
+    def window(keys):
+        slowest = max((stream_steps.get(k, 0.0) for k in keys), default=0.0)
+        return min(max(cfg.consistency_baseline_s, 2.0 * slowest), max(MAX_BASELINE_S, cfg.consistency_baseline_s))
+
+    return window("rv"), window("qw")
+
+
 def _consistency(rep: FlightReport, segs, rebuild, cfg: TrajectoryConfig, names, origin: str, units,
-                 alternatives) -> None:
+                 alternatives, stream_steps: Mapping[str, float] = {}) -> None:  # noqa: B006 (read only)
     """Refuse a flight whose kinematics disagree (naming the cause and fix), unless ``accept_inconsistent``."""
     dt = 1.0 / cfg.state_rate_hz
-    kin = kinematics(segs, dt, cfg.consistency_baseline_s)
+    base_v, base_w = _baselines(cfg, stream_steps)
+    kin = kinematics(segs, dt, base_v, base_w)
     if kin.r_dot.shape[0] == 0:
         return
     flag = {k: f"rerun with {_setting(names, key)}" for k, key in (("v", "velocity_frame"), ("w", "rate_frame"))}
@@ -716,7 +737,7 @@ def _consistency(rep: FlightReport, segs, rebuild, cfg: TrajectoryConfig, names,
     lim = consistency.Limits(cfg.consistency_max_residual, cfg.consistency_scale_tol, cfg.consistency_good_residual,
                              flag, auto)
     found = consistency.check(kin, rep.velocity_frame, rep.rate_frame, units, alternatives, lim,
-                              lambda repl: kinematics(rebuild(repl), dt, cfg.consistency_baseline_s), rep.evidence)
+                              lambda repl: kinematics(rebuild(repl), dt, base_v, base_w), rep.evidence)
     if not found:
         return
     if not cfg.accept_inconsistent:
@@ -766,7 +787,8 @@ def from_trajectory(t, r, q, v, w, u, *, control_times=None, valid=None, accel=N
                     trim_uncovered: bool = False,
                     names: Mapping[str, str] = {},  # noqa: B006 (read only)
                     origin: str | None = None, units: consistency.Units = {},  # noqa: B006
-                    alternatives: consistency.Alternatives = {}) -> tuple[Parts, FlightReport]:  # noqa: B006
+                    alternatives: consistency.Alternatives = {},  # noqa: B006
+                    stream_steps: Mapping[str, float] = {}) -> tuple[Parts, FlightReport]:  # noqa: B006
     """Any logged flight -> parts at ``rate_hz`` with f̃ (Eq. 1 inverse) and body-frame v, ω.
 
     Args:
@@ -788,6 +810,8 @@ def from_trajectory(t, r, q, v, w, u, *, control_times=None, valid=None, accel=N
       origin: names the flight's file in messages (default ``source``).
       units, alternatives: how the front end labelled each quantity's unit and which other readings of it
         it can build, so that a failed consistency check names the likely cause (:mod:`consistency`).
+      stream_steps: the median step [s] of each quantity ('r', 'q', 'v', 'w') on its own clock, when a front
+        end resampled it onto the state clock (the checks' windows cover two of them).
     Returns:
       ``(parts, report)``; ``parts.t`` is time since ``t[0]``.
     """
@@ -817,7 +841,7 @@ def from_trajectory(t, r, q, v, w, u, *, control_times=None, valid=None, accel=N
         return _continuous_segments(t, arr["r"], arr["q"], arr["v"], arr["w"], None, reason_N == 0, config,
                                     FlightReport(name="", maneuver=""))
 
-    _consistency(rep, segs, rebuild, config, names, origin, units, alternatives)
+    _consistency(rep, segs, rebuild, config, names, origin, units, alternatives, stream_steps)
     pieces = [p for seg in segs for p in _cut(rep, seg, t[0], t_c, u, config, rate_hz, part_s, min_part_s)]
     if not pieces:
         why = "no valid row" if not np.any(reason_N == 0) else "no piece long enough for a part"
