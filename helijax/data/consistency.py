@@ -36,8 +36,6 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from helijax import rotations
-
 # A speed and a body rate this small are at sensor-noise level: residuals are relative to at least these.
 SPEED_FLOOR_MPS = 0.5  # m/s
 RATE_FLOOR_RADPS = 0.2  # rad/s (11 °/s)
@@ -67,13 +65,6 @@ def best_scale(a_TK, b_TK) -> float:
     """Least-squares ``k`` in ``b ≈ k a`` (1 when a is all zero)."""
     den = float(np.sum(a_TK * a_TK))
     return float(np.sum(a_TK * b_TK) / den) if den > 0 else 1.0
-
-
-def body_rates_from_q(q_T4, q_dot_T4) -> np.ndarray:
-    """``ω = 2 vec(q̄ ⊗ q̇)``: the body rates a sampled attitude implies (inverse of Eq. 1's q̇ = ½ q ⊗ [0, ω])."""
-    q = np.asarray(q_T4, np.float64)
-    conj = q * np.array([1.0, -1.0, -1.0, -1.0])
-    return 2.0 * np.asarray(rotations.multiply(conj, np.asarray(q_dot_T4, np.float64)))[:, 1:]
 
 
 @dataclasses.dataclass(frozen=True)
