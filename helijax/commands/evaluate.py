@@ -82,14 +82,27 @@ def _add_rollouts(entry: dict, spec, params, prepared, args, run_dir) -> None:
               file=sys.stderr)
 
 
+def check_controls(run_dir, meta: dict, prepared, data_dir) -> None:
+    """The data must carry the controls the run was fitted with (also with --allow-other-data)."""
+    want, got = list(meta.get("controls") or []), list(prepared.control_names)
+    if len(want) != len(got):
+        raise HelijaxError(f"{data_dir} has {len(got)} control channels ({', '.join(got)}), but {run_dir} was fitted "
+                           f"with {len(want)} ({', '.join(want)}); its model cannot read this data")
+
+
 def run(args):
     if args.out:
         outputs.check_target(args.out, "comparison", overwrite=args.overwrite)
     loaded = load_checked(args.runs, args.data, args.allow_other_data)
     combined, per_run, cache = {}, [], {}
+    for run_dir, _spec, _params, meta in loaded:
+        check_controls(run_dir, meta, prepared_for(meta, args.data, cache), args.data)
     for run_dir, spec, params, meta in loaded:
         prepared = prepared_for(meta, args.data, cache)
         entry = evaluation.evaluate_model(spec, params, prepared, args.split)
+        bad = evaluation.first_nonfinite(entry)
+        if bad is not None:
+            raise HelijaxError(f"{run_dir}: metric {bad} is not finite (the model predicts NaN/inf); nothing written")
         if not args.no_rollouts:
             _add_rollouts(entry, spec, params, prepared, args, run_dir)
         for warning in (meta.get("fit") or {}).get("warnings", []):
