@@ -73,6 +73,7 @@ def test_fit_overwrite_replaces_a_run_only_when_complete(data_dir, tmp_path, cap
     assert main(["fit", "linear-lag", "--data", str(data_dir), "--out", str(run), "--overwrite"]) == 0
     assert json.loads((run / "model.json").read_text())["model"] == "linear-lag" != first["model"]
     assert sorted(p for p in os.listdir(tmp_path) if p.startswith(".")) == []  # no staging left behind
+    capsys.readouterr()  # the successful fits' own warnings (this data's parts are too short for 5 s rollouts)
     # a failing fit (bad data) leaves the old run exactly as it was
     before = tree_digest(run)
     one_line(["fit", "linear-accel", "--data", str(tmp_path / "nodata"), "--out", str(run), "--overwrite"], capsys)
@@ -90,6 +91,7 @@ def test_evaluate_checks_out_and_every_run_before_writing(data_dir, la_run, tmp_
     assert "no such run directory" in err and tree_digest(la_run) == before
     assert main(["evaluate", str(la_run), "--data", str(data_dir), "--out", str(tmp_path / "cmp")]) == 0
     assert json.loads((tmp_path / "cmp" / "comparison.json").read_text())["models"] == ["linear-accel"]
+    capsys.readouterr()  # the successful evaluate's own warnings
     assert "--overwrite" in one_line(["evaluate", str(la_run), "--data", str(data_dir), "--out",
                                       str(tmp_path / "cmp")], capsys)
 
