@@ -47,3 +47,12 @@ def prepare_data(directory, rate_hz: float, horizon_s: float, seed: int, split=N
                                 **({"sizes": tuple(split)} if split else {}))
     except ValueError as e:
         raise HelijaxError(f"{directory}: {e}") from None
+
+
+def prepared_for(meta: dict, data_dir, cache: dict):
+    """The data prepared as the run was (rate, horizon, seed, split), shared between runs through ``cache``."""
+    prep = meta["prepare"]
+    key = (prep["rate_hz"], prep["horizon_s"], prep["seed"], tuple(prep.get("split") or ()))
+    if key not in cache:
+        cache[key] = prepare_data(data_dir, *key)
+    return cache[key]

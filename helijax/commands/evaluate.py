@@ -15,7 +15,7 @@ import os
 import sys
 
 from helijax import configs, evaluation, outputs, report, runs
-from helijax.commands.common import positive_float, prepare_data
+from helijax.commands.common import positive_float, prepared_for
 from helijax.errors import HelijaxError
 
 
@@ -61,15 +61,6 @@ def load_checked(run_dirs, data_dir, allow_other_data: bool) -> list:
                 f"sha256 {str(fitted_on)[:12]} vs {digest[:12]}); pass --allow-other-data to evaluate anyway")
         loaded.append((run_dir, spec, params, meta))
     return loaded
-
-
-def prepared_for(meta: dict, data_dir, cache: dict):
-    """The data prepared as the run was (rate, horizon, seed, split), shared between runs through ``cache``."""
-    prep = meta["prepare"]
-    key = (prep["rate_hz"], prep["horizon_s"], prep["seed"], tuple(prep.get("split") or ()))
-    if key not in cache:
-        cache[key] = prepare_data(data_dir, *key)
-    return cache[key]
 
 
 def _add_rollouts(entry: dict, spec, params, prepared, args, run_dir) -> None:

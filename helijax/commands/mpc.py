@@ -17,7 +17,7 @@ import json
 import os
 
 from helijax import configs, mpc, outputs, plots, runs
-from helijax.commands.common import nonnegative_int, positive_int, prepare_data
+from helijax.commands.common import nonnegative_int, positive_int, prepared_for
 from helijax.fitted import compress, load_model
 
 
@@ -69,8 +69,7 @@ def controller_model(run_dir, model, config: configs.MpcConfig):
     if not data or not os.path.isdir(data):
         print(f"warning: {run_dir}: its dataset ({data}) is not here to compress relu-net; flying it uncompressed")
         return model
-    prep = meta["prepare"]
-    prepared = prepare_data(data, float(prep["rate_hz"]), float(prep["horizon_s"]), int(prep["seed"]), prep["split"])
+    prepared = prepared_for(meta, data, {})
     return compress(model, prepared, config.relu_compress)[0]
 
 

@@ -13,8 +13,8 @@ import json
 import os
 
 from helijax import configs, evaluation, outputs, plots, report
-from helijax.commands.common import positive_float
-from helijax.commands.evaluate import check_controls, load_checked, prepared_for
+from helijax.commands.common import positive_float, prepared_for
+from helijax.commands.evaluate import check_controls, load_checked
 from helijax.errors import HelijaxError
 
 
