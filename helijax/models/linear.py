@@ -189,19 +189,28 @@ def normal_equations(model: str, num_lags: int, split, chunk: int = 8192):
     return G, B, yy, n
 
 
-def solve_normal_equations(G, B, n, ridge=0.0, max_cond=1e10, rcond=1e-10):
+def scaled_spectrum(G, n):
+    """The eigenvalues of ``XᵀX / n`` with columns scaled to unit RMS (see :func:`solve_normal_equations`)."""
+    scale = np.sqrt(np.diag(G) / n)
+    scale = np.where(scale > 0, scale, 1.0)
+    return np.linalg.eigvalsh(G / n / np.outer(scale, scale))
+
+
+def solve_normal_equations(G, B, n, ridge=0.0, max_cond=1e10, rcond=1e-10, spectrum=None):
     """Least-squares coefficients from ``XᵀX``, ``XᵀY`` (float64) -> ``(C [D, 6], info)``.
 
     Columns are scaled to unit RMS first (the bias, velocities and squared
     control rates differ by orders of magnitude). Cholesky when the scaled
     system is well conditioned; otherwise lstsq with an explicit cut-off,
     i.e. the minimum-norm solution — never a silent default ``rcond``.
+    ``spectrum``: :func:`scaled_spectrum` of ``G`` when already known; a ridge
+    shifts every eigenvalue by itself, so a grid of ridges needs one eigensolve.
     """
     scale = np.sqrt(np.diag(G) / n)
     scale = np.where(scale > 0, scale, 1.0)  # an all-zero column gets coefficient 0 via the fallback
     Gs = G / n / np.outer(scale, scale) + ridge * np.eye(G.shape[0])
     Bs = B / n / scale[:, None]
-    eig = np.linalg.eigvalsh(Gs)
+    eig = np.linalg.eigvalsh(Gs) if spectrum is None else np.asarray(spectrum) + ridge
     cond = float(eig[-1] / eig[0]) if eig[0] > 0 else float("inf")
     solver, Cs = "cholesky", None
     if cond <= max_cond:
@@ -311,7 +320,8 @@ def choose_ridge(G, B, n, val_sums, config: LinearConfig):
     costs one solve per value. Ties go to the smaller ridge (0 first: the paper's fit).
     """
     Gv, Bv, yyv, nv = val_sums
-    fits = [solve_normal_equations(G, B, n, r, config.max_cond, config.rcond) for r in config.ridge_grid]
+    spectrum = scaled_spectrum(G, n)
+    fits = [solve_normal_equations(G, B, n, r, config.max_cond, config.rcond, spectrum) for r in config.ridge_grid]
     val_rms_RxF = np.stack([train_rms(Gv, Bv, yyv, nv, C) for C, _ in fits])
     pick_F = np.argmin(val_rms_RxF, axis=0)  # argmin keeps the first (smallest ridge) of equal values
     C = np.stack([fits[r][0][:, f] for f, r in enumerate(pick_F)], axis=1)
