@@ -128,6 +128,20 @@ class ReluRecipe:
     base: str = "quadratic-lag"
     # What η reads: "window" the whole p_t (Eq. 7) | "current" only x_t, y_t (the no-history ablation)
     net_inputs: str = "window"
+    # The output layer w, b at the start of training: "zero" (the untrained model is its base,
+    # Section V-C) | "ridge": closed-form ridge on the exemplar hidden layer, λ per head from
+    # ridge_lambdas on validation (helijax.training.relu_ridge; beyond the paper).
+    output_init: str = "zero"
+    ridge_rows: int = 16_384  # training windows the ridge's normal equations are accumulated over
+    ridge_lambdas: tuple[float, ...] = (1e-3, 1e-2, 1e-1)  # relative ridge λ grid (see relu_ridge)
+    val_rows: int = 0  # validation windows scored during training (a fixed subsample; 0: the whole split)
+    patience: int = 0  # early stopping: stop after this many validations without a new best (0: never)
+    # Wall-clock budget of the whole fit in seconds (None: run `steps`): N, the ridge λ and the
+    # number of steps are chosen on validation within it (helijax.training.relu_budget).
+    budget_s: float | None = None
+    # The budget steps N down its grid while fewer than this fraction of ``steps`` would fit (at the
+    # paper's data size N = 1000 with all its steps validates as well as N = 2500 and costs 0.4 of a step).
+    budget_min_fraction: float = 0.9
 
     def validate(self) -> "ReluRecipe":
         """Raise :class:`HelijaxError` on values a user could mistype."""
@@ -137,8 +151,16 @@ class ReluRecipe:
         _choice("schedule", self.schedule, ("halve", "cosine"))
         _choice("matmul dtype", self.matmul_dtype, MATMUL_DTYPES)
         _choice("init", self.init, ("exemplar", "gaussian"))
+        _choice("output init", self.output_init, ("zero", "ridge"))
         _positive_ints(self, ("hidden_units", "steps", "batch_size", "chunk", "eval_every", "checkpoint_every",
-                              "max_to_keep", "exemplar_pool"))
+                              "max_to_keep", "exemplar_pool", "ridge_rows"))
+        _nonnegative_ints(self, ("val_rows", "patience"))
+        if not self.ridge_lambdas or any(not (math.isfinite(v) and v >= 0) for v in self.ridge_lambdas):
+            raise HelijaxError(f"ridge λ grid must be finite numbers ≥ 0 (got {self.ridge_lambdas})")
+        if self.budget_s is not None:
+            _positive_finite("budget (seconds)", self.budget_s)
+        if not 0.0 <= self.budget_min_fraction <= 1.0:
+            raise HelijaxError(f"budget_min_fraction must lie in [0, 1] (got {self.budget_min_fraction})")
         if self.schedule == "cosine" and self.warmup_steps >= self.steps:
             raise HelijaxError(f"warm-up ({self.warmup_steps} steps) must be shorter than the run ({self.steps})")
         _positive_finite("learning rate", self.learning_rate)
@@ -156,6 +178,11 @@ class ReluRecipe:
         schedule = "halve" if self.schedule == "halve" else "warmup_cosine"
         return OptimizerConfig(name=name, learning_rate=self.learning_rate, schedule=schedule, steps=self.steps,
                                decay_step=self.decay_step, warmup_steps=self.warmup_steps, momentum=momentum)
+
+
+# Seconds of the fast recipe's whole fit on the 2-core CPU: at the paper's data size N = 1000 (or 500) gets
+# nearly all its 5 000 steps (make bench's time_to_accuracy; the README's speed section).
+FAST_BUDGET_S = 75.0
 
 
 def paper_recipe(**overrides) -> ReluRecipe:
@@ -177,17 +204,23 @@ def paper_recipe(**overrides) -> ReluRecipe:
 
 
 def fast_recipe(**overrides) -> ReluRecipe:
-    """Ours: standardised inputs and targets, unit-gain exemplars, Adam, warm-up + cosine, 1/10 of the steps."""
-    base = ReluRecipe(name="fast", steps=20_000, optimizer="adam", learning_rate=1e-3, schedule="cosine",
-                      warmup_steps=500, standardise=True, unit_gain=True, eval_every=2_000, checkpoint_every=2_000,
-                      matmul_dtype="bfloat16", base="auto")
+    """Ours: standardised inputs and targets, unit-gain exemplars, Adam with warm-up + cosine, minibatches of 400 at
+    twice fast's old rate (5 000 steps: the samples of the paper's 20 000 × 100 in a quarter of the steps, 1.9x
+    the work per step), planned within a wall-clock budget (N, output weight decay and steps chosen on
+    validation; see relu_budget), from a closed-form ridge output layer, validated on a fixed subsample with
+    early stopping."""
+    base = ReluRecipe(name="fast", steps=5_000, batch_size=400, optimizer="adam", learning_rate=2e-3,
+                      schedule="cosine", warmup_steps=500, standardise=True, unit_gain=True, eval_every=500,
+                      chunk=100, checkpoint_every=1_000, matmul_dtype="bfloat16", base="auto", output_init="ridge",
+                      ridge_rows=8192, val_rows=8192, patience=5, budget_s=FAST_BUDGET_S)
     return dataclasses.replace(base, **overrides)
 
 
 def tiny_recipe(**overrides) -> ReluRecipe:
     """A CI-sized run: N = 32, 300 steps, fp32 matmuls (exact golden values), everything else like ``fast``."""
     base = fast_recipe(name="tiny", hidden_units=32, steps=300, batch_size=32, warmup_steps=20, chunk=50,
-                       eval_every=100, checkpoint_every=100, exemplar_pool=4096, matmul_dtype="float32")
+                       eval_every=100, checkpoint_every=100, exemplar_pool=4096, matmul_dtype="float32",
+                       budget_s=None, val_rows=0, patience=0, output_init="zero", learning_rate=1e-3)
     return dataclasses.replace(base, **overrides)
 
 
@@ -203,6 +236,7 @@ def with_steps(recipe: ReluRecipe, steps: int | None) -> ReluRecipe:
     """``recipe`` shortened to ``steps``, keeping the schedule's shape and whole chunks."""
     if steps is None or steps == recipe.steps:
         return recipe
+    recipe = dataclasses.replace(recipe, budget_s=None)  # a step count given is run, not planned
     chunk = min(recipe.chunk, steps)
     steps = max(chunk, steps // chunk * chunk)
     every = max(chunk, (steps // 4) // chunk * chunk)  # validate (and checkpoint) four times a run
@@ -429,7 +463,7 @@ class GeneralitySweep:
     lines: tuple[tuple[str, str, float], ...] = (("n9, all training parts", "n9", 1.0),
                                                  ("n9, 25 % of them", "n9", 0.25), ("n9, 6 % of them", "n9", 0.06),
                                                  ("R-MAX class", "rmax", 1.0), ("450 electric", "450", 1.0))
-    relu_steps: int = 5000  # steps of the fast recipe per line (its N is the study's)
+    relu_budget_s: float | None = None  # the fast recipe's budget per line (None: the recipe's own)
     deep_steps: int = 3000  # relu-deep steps per line
 
 
@@ -636,13 +670,14 @@ class StudyConfig:
     init_ablation_retries: int = 3
     # The no-history ablation: QL with H = 0 + η on x_t, y_t; QL with H + η on x_t, y_t; the full model.
     history_ablation_hidden_units: int = 1000  # N per head of each arm
-    history_ablation_steps: int = 2500  # steps of each arm (the study's recipe, base quadratic-lag)
+    history_ablation_steps: int = 625  # steps of each arm (the study's recipe, base quadratic-lag; fast's 625 × 400
+    # windows are the 2 500 × 100 of the recipe before its minibatch grew)
     extrapolation_lags: int = 6  # samples of ω in the trivial f_ω extrapolation (the reference row)
     fig3_parts: int = 3  # test parts shown in Fig. 3
     fig7_units: int = 12  # hidden units shown in Fig. 7
     fig6_hidden_units: tuple[int, ...] = (10, 100, 500, PAPER_HIDDEN_UNITS)  # N grid of reproduce's Fig. 6
-    fig6_steps: int | None = 1000  # ReLU steps per Fig. 6 point in reproduce (short: the figure shows the trend;
-    # make sweep-hidden-units runs the full grid at the recipe's steps)
+    fig6_steps: int | None = 250  # ReLU steps per Fig. 6 point in reproduce (fast: 250 × 400 windows; short: the
+    # figure shows the trend; make sweep-hidden-units runs the full grid at the recipe's steps)
     sweep_hidden_units: tuple[int, ...] = (10, 50, 100, 250, 500, 1000, PAPER_HIDDEN_UNITS, 5000)  # Fig. 6 grid
     sweep_horizon_s: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0)  # s, H grid of make sweep-horizon
     sweep_steps: int | None = None  # ReLU steps per sweep point (None: the recipe's own)
@@ -695,7 +730,7 @@ def tiny() -> StudyConfig:
         rollout=RolloutConfig(horizon_s=1.0, report_horizons_s=(0.5, 1.0)),
         depth_sweep=DepthSweep(depths=(0, 2), width=32, steps=200, batch_size=64, multistep_steps=(10,),
                                multistep_train_steps=60),
-        generality=GeneralitySweep(lines=(("n9, all", "n9", 1.0), ("n9, half", "n9", 0.5)), relu_steps=100,
+        generality=GeneralitySweep(lines=(("n9, all", "n9", 1.0), ("n9, half", "n9", 0.5)),
                                    deep_steps=100),
         mpc=tiny_mpc(),
         mpc_full=tiny_mpc(),
@@ -725,6 +760,13 @@ def _positive_ints(config, fields) -> None:
         value = getattr(config, field)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise HelijaxError(f"{field} must be a positive integer (got {value!r})")
+
+
+def _nonnegative_ints(config, fields) -> None:
+    for field in fields:
+        value = getattr(config, field)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise HelijaxError(f"{field} must be an integer ≥ 0 (got {value!r})")
 
 
 def _positive_finite(what: str, value) -> None:

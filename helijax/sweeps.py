@@ -63,7 +63,8 @@ def sweep_hidden_units(prepared, config: StudyConfig, recipe_name, grid, steps, 
     spec = models.get("relu-net")
     rows = []
     for i, n in enumerate(grid):
-        recipe = config.recipe(recipe_name, hidden_units=int(n), steps=steps)
+        # N is the swept variable: the budget (which would choose it) is off
+        recipe = config.recipe(recipe_name, hidden_units=int(n), steps=steps, budget_s=None)
         params, _, seconds = fit_relu(prepared, recipe, jax.random.fold_in(key, i), progress)
         train, val = rms(spec, params, prepared, "train"), rms(spec, params, prepared, "val")
         rows.append({"hidden_units": int(n), "steps": recipe.steps, "seconds": seconds,
@@ -84,7 +85,7 @@ def sweep_horizon(parts, config: StudyConfig, recipe_name, grid_s, steps, seed, 
         row = {"horizon_s": float(h), "num_lags": prepared.num_lags}
         for name in LAG_MODELS:
             row[name] = rms(models.get(name), training.fit(name, prepared, config.linear)[0], prepared, "val")
-        recipe = config.recipe(recipe_name, steps=steps)
+        recipe = config.recipe(recipe_name, steps=steps, budget_s=None)  # the same N and steps at every H
         params, _, seconds = fit_relu(prepared, recipe, jax.random.fold_in(key, i), progress)
         row["relu-net"] = rms(models.get("relu-net"), params, prepared, "val")
         row["relu_seconds"] = seconds
@@ -334,10 +335,11 @@ def keep_training_parts(prepared, fraction: float, seed: int):
 def generality_line(prepared, config: StudyConfig, key) -> dict:
     """Every model of :data:`GENERALITY_MODELS` on one data set: test RMS, improvement, fit time, checks."""
     g = config.generality
-    cfgs = {"relu-net": config.recipe(steps=g.relu_steps), "relu-deep": dataclasses.replace(config.deep,
-                                                                                            steps=g.deep_steps),
+    relu_recipe = config.recipe(**({} if g.relu_budget_s is None else {"budget_s": g.relu_budget_s}))
+    cfgs = {"relu-net": relu_recipe, "relu-deep": dataclasses.replace(config.deep, steps=g.deep_steps),
             "mlp": config.mlp}
     metrics, seconds, fitted = {}, {}, {}
+    choice = None
     for i, name in enumerate(GENERALITY_MODELS):
         t0 = time.perf_counter()
         if name == "relu-net-ms":  # this line's relu-net, fine-tuned: its time is the fit's plus the fine-tune's
@@ -345,8 +347,13 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
                                                  jax.random.fold_in(key, i))
             seconds[name] = seconds["relu-net"] + time.perf_counter() - t0
         else:
-            params, _ = training.fit(name, prepared, cfgs.get(name, config.linear), jax.random.fold_in(key, i))
+            params, report = training.fit(name, prepared, cfgs.get(name, config.linear), jax.random.fold_in(key, i))
             seconds[name] = time.perf_counter() - t0
+            if name == "relu-net":
+                choice = relu_choice(report)
+                gap = {sp: evaluation.evaluate_model(models.get(name), params, prepared, sp)["rms"]["overall"]
+                       for sp in ("train", "val")}
+                choice["val_over_train"] = gap["val"] / gap["train"]  # > 2: fit relu-net warns of over-fitting
         fitted[name] = params
         metrics[name] = evaluation.evaluate_model(models.get(name), params, prepared, "test")
         metrics[name]["rollout"] = evaluation.evaluate_model_rollouts(models.get(name), params, prepared, "test",
@@ -362,7 +369,8 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
     best = max((m for m in metrics if m != "mlp"), key=lambda m: mean_imp[m])
     # the best helijax model that fits in no more time than the MLP (a user's budget)
     quick = max((m for m in metrics if m != "mlp" and seconds[m] <= seconds["mlp"]), key=lambda m: mean_imp[m])
-    return {"train_parts": prepared.splits["train"].parts.num_parts, "test_rms": {m: e["rms"] for m, e in
+    return {"train_parts": prepared.splits["train"].parts.num_parts, "relu_choice": choice,
+            "test_rms": {m: e["rms"] for m, e in
                                                                                    metrics.items()},
             "improvement_pct": imp, "mean_improvement_pct": mean_imp,
             "mean_improvement_fv_pct": {m: means[m]["f_v"] for m in metrics}, "fit_s": seconds,
@@ -373,6 +381,26 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
             "best_beats_mlp": bool(mean_imp[best] > mean_imp["mlp"]),
             "best_fit_s_within_mlp": bool(seconds[best] <= seconds["mlp"]), "best_within_mlp_time": quick,
             "best_within_mlp_time_beats_mlp": bool(mean_imp[quick] > mean_imp["mlp"])}
+
+
+def relu_choice(report) -> dict:
+    """What relu-net's fit chose on validation (its budget's plan) and what it ran: N, λ per head, steps."""
+    plan = (report.choice or {}).get("budget") or {}
+    ran = [h["step"] for h in report.history if "step" in h]
+    return {"hidden_units": report.config.hidden_units, "steps_planned": report.config.steps,
+            "steps_run": max(ran) if ran else 0, "lam": plan.get("lam"), "unit_counts": plan.get("unit_counts"),
+            "ridge_overall": plan.get("ridge_overall")}
+
+
+def choice_cell(choice: dict | None) -> str:
+    """relu-net's choice as a table cell: N, the steps run (of those planned) and the λ range over the heads."""
+    if not choice:
+        return "–"
+    lam = choice.get("lam")
+    lam_text = "" if not lam else (f", λ {min(lam):g}" if min(lam) == max(lam) else f", λ {min(lam):g}–{max(lam):g}")
+    ratio = choice.get("val_over_train")
+    ratio_text = "" if ratio is None else f"; val/train RMS {ratio:.2f}"
+    return f"N {choice['hidden_units']}, {choice['steps_run']}/{choice['steps_planned']} steps{lam_text}{ratio_text}"
 
 
 def _rollout_summary(block: dict) -> dict:
@@ -387,8 +415,9 @@ def generality_table(lines: dict) -> list[str]:
     names = list(GENERALITY_MODELS)[1:]
     out = ["Cells: mean improvement over Linear Accel on all six components / on f_v only (fit time).", "",
            "| data set | train parts | " + " | ".join(names) + " | best helijax beats MLP | in no more time | "
-           "best within the MLP's time beats it | ordering LA > LL > QL > ReLU (fv_z) | relu-net ≤ its base (val) |",
-           "|---" * (len(names) + 7) + "|"]
+           "best within the MLP's time beats it | ordering LA > LL > QL > ReLU (fv_z) | relu-net ≤ its base (val) | "
+           "relu-net's choice on validation |",
+           "|---" * (len(names) + 8) + "|"]
     for label, r in lines.items():
         fv = r.get("mean_improvement_fv_pct", {})
         cells = [f"{r['mean_improvement_pct'][m]:.1f} / {_pct_cell(fv.get(m))} ({r['fit_s'][m]:.0f} s)"
@@ -397,7 +426,7 @@ def generality_table(lines: dict) -> list[str]:
         out.append(f"| {label} | {r['train_parts']} | " + " | ".join(cells) + f" | {yes(r['best_beats_mlp'])} "
                    f"({r['best']}) | {yes(r['best_fit_s_within_mlp'])} | {yes(r['best_within_mlp_time_beats_mlp'])} "
                    f"({r['best_within_mlp_time']}) | {yes(r['ordering_holds'])} | "
-                   f"{yes(r['relu_not_worse_than_base_on_val'])} |")
+                   f"{yes(r['relu_not_worse_than_base_on_val'])} | {choice_cell(r.get('relu_choice'))} |")
     return out + ["", *generality_rollout_table(lines)]
 
 

@@ -58,8 +58,13 @@ OPTIONS = {
                                  "default)"), RELU, "base"),
     "--init": ("relu_init", dict(choices=("exemplar", "gaussian"), help="initialisation (Section V-C)"), RELU,
                "init"),
-    "--steps": ("relu_steps", dict(type=positive_int, help="optimiser steps (paper 200000, fast 20000); the "
-                                   "schedule keeps its shape"), RELU, "steps"),
+    "--steps": ("relu_steps", dict(type=positive_int, help="optimiser steps (paper 200000, fast: chosen within "
+                                   "its budget, at most 5000); the schedule keeps its shape; turns the budget "
+                                   "off"), RELU, "steps"),
+    "--budget-s": ("relu_budget_s", dict(type=positive_float, help="wall seconds for the whole fit: N (down to a "
+                                         "fifth of --hidden-units), the output weight decay and the steps are "
+                                         "chosen on validation within it (fast's default; see relu_budget)"),
+                   RELU, "budget_s"),
     "--learning-rate": ("relu_learning_rate", dict(type=positive_float, help="peak learning rate of the "
                                                    "mean-squared loss"), RELU, "learning_rate"),
     "--matmul-dtype": ("relu_matmul_dtype", dict(choices=configs.MATMUL_DTYPES, help="operand type of the step's "
@@ -142,6 +147,7 @@ def config_from_args(model: str, args):
         # Keep the schedule's shape: halve at half the run, and check at least at the end.
         fields["decay_step"] = max(1, fields["steps"] // 2)
         fields["warmup_steps"] = min(recipe.warmup_steps, fields["steps"] // 10)
+        fields.setdefault("budget_s", None)  # steps given: run them (with --budget-s too: the most it may plan)
     every = given.get("--checkpoint-every")
     if every is not None:
         chunk = min(recipe.chunk, every)
@@ -212,6 +218,11 @@ def generalisation(name: str, params, prepared) -> dict:
     return out
 
 
+def validation_curve(history: list) -> list[dict]:
+    """Each validation of the run: step, seconds into training and the score per group (lower is better)."""
+    return [{"step": h["step"], "elapsed_s": h.get("elapsed_s"), "val": h["val"]} for h in history if "val" in h]
+
+
 def validation_scores(name: str, params, prepared) -> dict | None:
     """The fitted model on the validation split, one step and in free runs (:data:`helijax.configs.ROLLOUT`)."""
     val = prepared.splits.get("val")
@@ -250,6 +261,7 @@ def run(args):
         fit = {"seconds": seconds, "n_train_examples": prepared.splits["train"].num_examples,
                "dropped_parts": prepared.dropped_parts, "best_val": report.best_val, "best_step": report.best_step,
                "resumed_from": report.resumed_from, "train_rms": gap.get("train"), "val_rms": gap.get("val"),
+               "choice": report.choice, "val_curve": validation_curve(report.history),
                "warnings": warnings, "val_rollout": (val_scores or {}).get("rollout")}
         runs.save_run(workdir, args.model, params, prepared, config=report.config,
                       data={"path": os.path.abspath(args.data), "sha256": digest}, fit=fit)

@@ -68,6 +68,7 @@ class Schedule:
     groups: int = 1  # G; > 1: the best is chosen per leading-axis slice of every parameter
     select_best: bool = True  # False: the final parameters, whatever validation says
     patience: int | None = None  # early stopping: stop after this many validations without a new best
+    deadline_s: float | None = None  # stop after the chunk that passes this many wall seconds of this call
 
     def validate(self) -> "Schedule":
         for field in ("steps", "chunk", "eval_every", "checkpoint_every"):
@@ -183,7 +184,8 @@ def train(trainer, state: TrainState, run_key, *, checkpoints=None, progress: bo
             entry = {"step": step, **trainer.summary(metrics), "loss": float(np.mean(np.asarray(metrics["loss"]))),
                      "elapsed_s": time.perf_counter() - started}
             watch.loss(entry["loss"], step, state)
-            if has_val and (step % sch.eval_every == 0 or step == sch.steps):
+            late = sch.deadline_s is not None and entry["elapsed_s"] >= sch.deadline_s and step < sch.steps
+            if has_val and (step % sch.eval_every == 0 or step == sch.steps or late):
                 score = trainer.validate(state.params)
                 entry["val"] = score.tolist()
                 watch.validation(score, step, state)
@@ -192,6 +194,8 @@ def train(trainer, state: TrainState, run_key, *, checkpoints=None, progress: bo
             stop = sch.patience is not None and stale >= sch.patience
             if stop:
                 entry["stopped_early"] = True
+            elif late:  # out of wall time: the last chunk was validated above
+                stop = entry["stopped_at_deadline"] = True
             history.append(entry)
             if checkpoints is not None and (step % sch.checkpoint_every == 0 or step == sch.steps or stop):
                 checkpoints.save(step, _payload(state, best), history)

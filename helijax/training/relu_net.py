@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 import warnings
 
 import jax
@@ -42,7 +43,7 @@ from helijax.configs import ReluRecipe
 from helijax.data import pipeline
 from helijax.errors import HelijaxError
 from helijax.models import linear, one_step_rms, pad_chunk, relu
-from helijax.training import loop, parallel
+from helijax.training import loop, parallel, relu_budget, relu_ridge
 from helijax.training.loop import Schedule, TrainState, apply_gradients, train
 
 DRAW_STEPS = 100  # minibatches drawn per jitted call: 2 x 47 MB of bf16 windows at the paper's shapes
@@ -116,9 +117,11 @@ def draw_batches(data: TrainData, run_key, first_step, batch_size: int, length: 
     return Batches(x=x, xT=jnp.swapaxes(x, 2, 3), r=r)
 
 
-def step(state: TrainState, batch: Batches, key, recipe: ReluRecipe, mesh=None):
+def step(state: TrainState, batch: Batches, key, recipe: ReluRecipe, mesh=None, l2_H=None):
     """One optimiser step of all six heads on one pre-drawn minibatch: ``-> (state, {"loss": mse [H]})``.
 
+    ``l2_H``: per head, a penalty l2 |w|² on the output weights added to the loss
+    (the ridge's, when :mod:`.relu_budget` chose one; None: none, the paper's loss).
     ``key`` is unused (the minibatch was drawn from it already). With a ``mesh``
     the minibatch is split over its "batch" axis (data parallel); XLA inserts the
     gradient all-reduce, the parameters stay replicated.
@@ -129,16 +132,18 @@ def step(state: TrainState, batch: Batches, key, recipe: ReluRecipe, mesh=None):
         x_HxBxD, xT_HxDxB, r_HxB = parallel.shard_batch(mesh, x_HxBxD, xT_HxDxB, r_HxB)
     W_mm = state.params["W"].astype(recipe.matmul_dtype)
     grads, mse_H = loss_grads(state.params, W_mm, x_HxBxD, xT_HxDxB, r_HxB)
+    if l2_H is not None:
+        grads = dict(grads, w=grads["w"] + 2.0 * l2_H[:, None] * state.params["w"])
     return apply_gradients(state, grads, recipe.optimizer_config()), {"loss": mse_H}
 
 
 @functools.partial(jax.jit, static_argnames=("recipe", "mesh"))
-def scan_steps(state: TrainState, batches: Batches, recipe: ReluRecipe, mesh=None):
+def scan_steps(state: TrainState, batches: Batches, recipe: ReluRecipe, mesh=None, l2_H=None):
     """One :func:`step` per pre-drawn minibatch, in one ``lax.scan`` (no per-step Python)."""
-    return jax.lax.scan(lambda s, b: step(s, b, None, recipe, mesh), state, batches)
+    return jax.lax.scan(lambda s, b: step(s, b, None, recipe, mesh, l2_H), state, batches)
 
 
-def advance(state: TrainState, data: TrainData, run_key, recipe: ReluRecipe, length: int, mesh=None):
+def advance(state: TrainState, data: TrainData, run_key, recipe: ReluRecipe, length: int, mesh=None, l2_H=None):
     """``length`` steps from ``state.step``: draws of up to ``DRAW_STEPS`` minibatches, each scanned in one call.
 
     ``-> (state, {"loss": [length, H]})``. Step s trains on the minibatch of
@@ -148,7 +153,7 @@ def advance(state: TrainState, data: TrainData, run_key, recipe: ReluRecipe, len
     while done < length:
         n = min(DRAW_STEPS, length - done)
         batches = draw_batches(data, run_key, state.step, recipe.batch_size, n, recipe.matmul_dtype)
-        state, metrics = scan_steps(state, batches, recipe, mesh)
+        state, metrics = scan_steps(state, batches, recipe, mesh, l2_H)
         losses.append(metrics["loss"])
         done += n
     return state, {"loss": jnp.concatenate(losses) if len(losses) > 1 else losses[0]}
@@ -193,6 +198,37 @@ def init_heads(data: TrainData, recipe: ReluRecipe, key):
     key_pool, key_init = jax.random.split(key)
     pool = exemplar_pool(data, key_pool, recipe.exemplar_pool)
     return relu.init_exemplar(key_init, pool, recipe.hidden_units, unit_gain=recipe.unit_gain)
+
+
+def subset(data: TrainData, rows: np.ndarray) -> TrainData:
+    """The examples ``rows`` of ``data`` (the same per-sample features and scaling)."""
+    rows = jnp.asarray(rows, jnp.int32)
+    return data.replace(index=data.index[rows], residual=data.residual[rows])
+
+
+def validation_subset(val: TrainData | None, recipe: ReluRecipe, key) -> TrainData | None:
+    """What training validates on: a fixed random ``recipe.val_rows`` of ``val`` (drawn once), or all of it."""
+    if val is None or not recipe.val_rows or recipe.val_rows >= val.index.shape[0]:
+        return val
+    return subset(val, relu_ridge.subsample(val.index.shape[0], recipe.val_rows, key))
+
+
+def output_start(heads, data: TrainData, val: TrainData | None, recipe: ReluRecipe, key):
+    """The output layer training starts from, by ``recipe.output_init``: ``-> (heads, choice or None)``.
+
+    ``"ridge"`` solves it in closed form on the hidden layer (:mod:`.relu_ridge`),
+    λ per head on ``val`` (the training-time validation windows); ``choice`` records
+    the λ chosen and the validation RMS of every λ (f units).
+    """
+    if recipe.output_init == "zero":
+        return heads, None
+    rows = relu_ridge.subsample(data.index.shape[0], recipe.ridge_rows, key)
+    val_rows = np.arange(0 if val is None else val.index.shape[0])
+    fit = relu_ridge.fit_output_layer(heads, data, val, recipe.ridge_lambdas, rows, val_rows, recipe.matmul_dtype)
+    std_H = np.asarray(data.target_std_H)
+    choice = {"lambdas": list(fit.lambdas), "lambda": fit.lam.tolist(), "train_rows": int(rows.shape[0]),
+              "val_rows": int(val_rows.shape[0]), "val_rms": (fit.val_rms * std_H).tolist()}
+    return dict(heads, w=fit.w, b=fit.b), choice
 
 
 def prepare_data(prepared, recipe: ReluRecipe, base=None):
@@ -278,15 +314,17 @@ def runnable_recipe(recipe: ReluRecipe, state: TrainState, data: TrainData, key,
 class Trainer:
     """relu-net for :func:`helijax.training.loop.train`: six heads, chosen head by head."""
 
-    def __init__(self, recipe: ReluRecipe, data: TrainData, val: TrainData | None, mesh=None):
-        self.recipe, self.data, self.val, self.mesh = recipe, data, val, mesh
+    def __init__(self, recipe: ReluRecipe, data: TrainData, val: TrainData | None, mesh=None, l2_H=None,
+                 deadline_s: float | None = None):
+        self.recipe, self.data, self.val, self.mesh, self.l2_H = recipe, data, val, mesh, l2_H
         self.schedule = Schedule(name="relu-net", steps=recipe.steps, chunk=recipe.chunk,
                                  eval_every=recipe.eval_every, checkpoint_every=recipe.checkpoint_every,
-                                 max_to_keep=recipe.max_to_keep, groups=relu.NUM_HEADS)
+                                 max_to_keep=recipe.max_to_keep, groups=relu.NUM_HEADS,
+                                 patience=recipe.patience or None, deadline_s=deadline_s)
         self.has_validation = val is not None
 
     def advance(self, state, run_key, length):
-        return advance(state, self.data, run_key, self.recipe, length, self.mesh)
+        return advance(state, self.data, run_key, self.recipe, length, self.mesh, self.l2_H)
 
     def place(self, state):
         """Put a restored state where the run's arrays live (every device of the mesh)."""
@@ -311,6 +349,8 @@ class FitReport:
     best_step: list
     history: list
     resumed_from: int | None
+    choice: dict | None = None  # what was chosen on validation before or instead of training (relu-net)
+    setup_s: float | None = None  # wall seconds from the call to the first training step (base, init, ridge)
 
 
 def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, mesh=None, on_chunk=None):
@@ -320,36 +360,153 @@ def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, m
     per-head best-on-validation heads.
     """
     recipe.validate()
+    started = time.perf_counter()
     base, data, val = prepare_data(prepared, recipe)
     key_init, key_run = jax.random.split(key)
-    state = init_state(init_heads(data, recipe, key_init), recipe)
+    heads = init_heads(data, recipe, key_init)
+    # keys of the new options are folded from key_init, so runs without them stay bit-identical
+    val_train = validation_subset(val, recipe, jax.random.fold_in(key_init, 1))
     if mesh is not None:
         parallel.check_batch(mesh, recipe.batch_size)
-        state, data = parallel.replicate(mesh, state), parallel.replicate(mesh, data)
+        data = parallel.replicate(mesh, data)
+    l2_H, deadline_s = None, None
+    if recipe.budget_s is not None:
+        plan = plan_budget(heads, data, val_train, val, recipe, jax.random.fold_in(key_init, 2), key_run, started,
+                           checkpoints, mesh)
+        recipe, heads, l2_H = plan["recipe"], plan["heads"], plan["l2"]
+        choice = {"budget": plan["record"]}
+    else:
+        heads, choice = output_start(heads, data, val_train, recipe, jax.random.fold_in(key_init, 2))
+    state = init_state(heads, recipe)
+    if mesh is not None:
+        state = parallel.replicate(mesh, state)
     recipe = runnable_recipe(recipe, state, data, key_run, mesh)
-    result = train(Trainer(recipe, data, val, mesh), state, key_run, checkpoints=checkpoints, progress=progress,
-                   on_chunk=on_chunk)
+    setup_s = time.perf_counter() - started
+    if choice is not None and "budget" in choice:  # what is left of the plan's training time, from now
+        deadline_s = max(0.0, choice["budget"]["planned_s"] - (setup_s - choice["budget"]["planned_at_s"]))
+    result = train(Trainer(recipe, data, val_train, mesh, l2_H, deadline_s), state, key_run,
+                   checkpoints=checkpoints, progress=progress, on_chunk=on_chunk)
     heads = relu.fold_standardisation(result.best_params, data.mean_D, data.inv_std_D, data.target_std_H)
-    params = never_worse_than_base({"base": base, "heads": heads}, prepared.splits.get("val"))
-    report = FitReport(recipe, np.asarray(result.best_score).tolist(), np.asarray(result.best_step).tolist(),
-                       result.history, result.resumed_from)
+    params, final_val = never_worse_than_base({"base": base, "heads": heads}, prepared.splits.get("val"))
+    # chosen on the subsample, scored on the whole split (the fp32 check's numbers)
+    best_val = result.best_score if val_train is val else final_val
+    report = FitReport(recipe, np.asarray(best_val).tolist(), np.asarray(result.best_step).tolist(),
+                       result.history, result.resumed_from, choice, setup_s)
     return params, report
+
+
+def plan_budget(heads, data, val_train, val, recipe: ReluRecipe, key, run_key, started: float, checkpoints=None,
+                mesh=None) -> dict:
+    """The run :mod:`.relu_budget` plans within ``recipe.budget_s`` seconds from ``started``.
+
+    ``-> {"recipe", "heads", "l2" [H] or None, "record"}``; a resumed run
+    (``checkpoints`` holding a plan) replays the saved N and steps.
+    """
+    counts = relu_budget.unit_grid(recipe.hidden_units)
+    timing = {}
+
+    def trial(n):
+        timing[n] = _timed_trial(heads, n, data, val_train, recipe, run_key, mesh)
+        return _per_step_s(timing[n], recipe)
+
+    trial(counts[-1])
+    final_s = _final_check_s(timing[counts[-1]][2], val_train, val)
+    left_s = lambda: recipe.budget_s - (time.perf_counter() - started) - final_s  # noqa: E731
+    saved = relu_budget.load_plan(checkpoints)  # a resumed run: the n and steps it was planned with
+    if saved is None:
+        affordable = relu_budget.affordable(counts, trial, left_s, recipe)
+    else:
+        affordable = tuple(c for c in counts if c <= saved["hidden_units"])
+    n, table, pick_H = affordable[0], None, None
+    if val_train is not None:  # validation's choice among the affordable n (the data may want fewer units)
+        k, pick_H, table = relu_budget.choose_capacity(relu_budget.truncate(heads, affordable[0]), data, val_train,
+                                                       dataclasses.replace(recipe, hidden_units=affordable[0]), key,
+                                                       data.target_std_H, counts=affordable)
+        n = affordable[k] if saved is None else affordable[0]
+        pick_H = table["pick"][affordable.index(n)]
+    if n not in timing:
+        trial(n)
+    steps = relu_budget.steps_within(left_s(), _per_step_s(timing[n], recipe), recipe)
+    if saved is not None:
+        steps = saved["steps"]
+    heads, l2_H, lam_H = _planned_heads(relu_budget.truncate(heads, n), table, affordable, n, pick_H, recipe)
+    plan = relu_budget.Plan(
+        hidden_units=int(n), steps=int(steps), lam=tuple(float(v) for v in lam_H),
+        l2=tuple(float(v) for v in (np.zeros(relu.NUM_HEADS) if l2_H is None else np.asarray(l2_H))),
+        unit_counts=tuple(int(c) for c in counts), ridge_counts=tuple(int(c) for c in affordable),
+        ridge_val_rms=[] if table is None else np.asarray(table["rms_f"]).tolist(),
+        ridge_overall=[] if table is None else np.asarray(table["overall"]).tolist(),
+        step_ms={int(c): 1e3 * _per_step_s(t, recipe) for c, t in timing.items()}, planned_s=float(left_s()),
+        planned_at_s=float(time.perf_counter() - started))
+    relu_budget.save_plan(checkpoints, plan)
+    return {"recipe": relu_budget.planned_recipe(timing[n][0], n, steps), "heads": heads, "l2": l2_H,
+            "record": plan.as_dict()}
+
+
+def _per_step_s(timed, recipe: ReluRecipe) -> float:
+    """Seconds per step of a timed trial, its share of the validation checks included."""
+    _, step_s, check_s = timed
+    return step_s + check_s / min(recipe.eval_every, recipe.steps)
+
+
+def _final_check_s(check_s: float, val_train, val) -> float:
+    """The final fp32 check on the whole validation split, from the time of one check on the subsample."""
+    if val_train is None:
+        return 0.0
+    return check_s * relu_budget.FINAL_CHECK_FACTOR * val.index.shape[0] / val_train.index.shape[0]
+
+
+def _planned_heads(heads, table, counts, n: int, pick_H, recipe: ReluRecipe):
+    """``-> (heads, l2 [H] or None, λ [H])``: the n-unit layer with its ridge output layer (``output_init``) and
+    the ridge's penalty λ · mean unit power, per head; without validation: as drawn, no penalty."""
+    if table is None:
+        return heads, None, np.full(relu.NUM_HEADS, min(recipe.ridge_lambdas))
+    k = counts.index(n)
+    lam_H = np.asarray(recipe.ridge_lambdas, float)[pick_H]
+    l2_H = jnp.asarray(lam_H * table["power"][:, :n].mean(axis=1), jnp.float32)
+    if recipe.output_init == "ridge":
+        wb_HxM = table["wb"][k][pick_H, np.arange(relu.NUM_HEADS)]
+        ok_H = jnp.all(jnp.isfinite(wb_HxM), axis=-1)  # a head no λ could solve starts at η = 0
+        wb_HxM = jnp.where(ok_H[:, None], wb_HxM, 0.0)
+        heads = dict(heads, w=wb_HxM[:, :n], b=wb_HxM[:, -1])
+    return heads, l2_H, lam_H
+
+
+def _timed_trial(heads, n: int, data, val_train, recipe: ReluRecipe, run_key, mesh=None):
+    """``-> (recipe at n, seconds per step, seconds per validation check)``, timed on thrown-away calls
+    (drawing the minibatches included)."""
+    trial = relu_budget.planned_recipe(recipe, n, recipe.steps)
+    state = init_state(relu_budget.truncate(heads, n), trial)
+    trial = runnable_recipe(trial, state, data, run_key, mesh)
+    length = relu_budget.TIMED_STEPS
+
+    def run():
+        batches = draw_batches(data, run_key, state.step, trial.batch_size, length, trial.matmul_dtype)
+        return scan_steps(state, batches, trial, mesh)
+
+    step_s = relu_budget.time_step(run) / length
+    check_s = 0.0
+    if val_train is not None:
+        check_s = relu_budget.time_step(lambda: residual_rms(state.params, val_train, matmul_dtype=trial.matmul_dtype))
+    return trial, step_s, check_s
 
 
 def never_worse_than_base(params, val):
     """Switch off (η = 0) every head whose final fp32 model is worse on validation than the base alone.
+
+    ``-> (params, validation RMS per component of the result [6], None without validation)``.
 
     Selection during training scores in the step's arithmetic (bf16 matmuls, the
     network's standardised units); this last check in fp32 on raw windows makes
     the guarantee exact: each component is at worst its closed-form base.
     """
     if val is None or val.num_examples == 0:
-        return params
+        return params, None
     full = one_step_rms(relu.predict_window, params, val)
     base = one_step_rms(linear.predict_window, params["base"], val)
     worse = jnp.asarray(full > base)
     if not bool(jnp.any(worse)):
-        return params
+        return params, full
     heads = dict(params["heads"], w=jnp.where(worse[:, None], 0.0, params["heads"]["w"]),
                  b=jnp.where(worse, 0.0, params["heads"]["b"]))
-    return dict(params, heads=heads)
+    return dict(params, heads=heads), np.minimum(full, base)
