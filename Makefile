@@ -42,7 +42,7 @@ test: ## run the test suite on the CPU (what CI runs)
 lint: ## ruff over the package, experiments and tests
 	$(VENV)/bin/ruff check helijax experiments tests
 
-bench: ## speed/memory benchmarks, JSON results under bench/ (RELU_RUN=run: the relu-net to compress and time)
+bench: ## speed/memory and time-to-accuracy benchmarks, JSON + figure under bench/ (RELU_RUN=run: the relu-net to compress and time)
 	$(PY) -m experiments.bench --out bench $(if $(RELU_RUN),--relu-run $(RELU_RUN))
 
 simulate: ## generate the simulator data set (CONFIG=paper|tiny, SEED) into the cache under data/ that reproduce reads

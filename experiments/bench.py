@@ -17,7 +17,8 @@ import platform
 import time
 
 # module names under experiments.benchmarks, run in this order
-BENCHMARKS = ("import_stanford", "import_logs", "simulate", "relu_step", "baselines", "rollout", "relu_compress", "mpc")
+BENCHMARKS = ("import_stanford", "import_logs", "simulate", "relu_step", "baselines", "rollout", "relu_compress", "mpc",
+              "time_to_accuracy")
 
 
 def machine() -> dict:
@@ -48,7 +49,10 @@ def main(argv=None) -> int:
         print(f"[bench] {name} ...", flush=True)
         t0 = time.perf_counter()
         bench = importlib.import_module(f"experiments.benchmarks.{name}")
-        extra = {"relu_run": args.relu_run} if "relu_run" in inspect.signature(bench.run).parameters else {}
+        params = inspect.signature(bench.run).parameters
+        extra = {"relu_run": args.relu_run} if "relu_run" in params else {}
+        if "out_dir" in params:  # benchmarks that draw a figure put it beside bench.json
+            extra["out_dir"] = args.out
         results["results"][name] = bench.run(quick=args.quick, **extra)
         results["results"][name]["bench_wall_s"] = time.perf_counter() - t0
         print(json.dumps(results["results"][name], indent=1), flush=True)

@@ -792,3 +792,57 @@ def mpc_trajectories(panels: Mapping[str, Mapping], path, title: str = "MPC in t
     fig.legend(handles, labels, loc="outside lower center", ncols=min(len(labels), 7), fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=12)
     return _save(fig, path)
+
+
+# ------------------------------------------------------------------------------- time to accuracy (make bench)
+
+
+def time_to_accuracy(result: Mapping, path) -> Path:
+    """Best-so-far validation RMS against wall seconds of each fit, one panel per data set, and fit time against
+    training windows (log-log) in the last panel.
+
+    ``result`` is the ``time_to_accuracy`` benchmark's dict: ``{"airframes": {name: {model: {"curve": [(s, rms)],
+    "fit_s"}}}, "scaling": {"rows": [{"train_windows", "fit_s": {model: s}}]}}``. The MLP's final validation
+    RMS is drawn dashed in each panel (the line to pass).
+    """
+    airframes = result["airframes"]
+    if not airframes:
+        raise ValueError("time_to_accuracy: no data sets given")
+    fig = _figure(4.2 * (len(airframes) + 1), 4.0)
+    axes = fig.subplots(1, len(airframes) + 1)
+    for ax, (name, rows) in zip(axes, airframes.items(), strict=False):
+        for model, row in rows.items():
+            pts = np.asarray([(t, v) for t, v in row["curve"] if t is not None and np.isfinite(t)], np.float64)
+            if pts.size == 0:
+                continue
+            _finite(f"{name}/{model} curve", pts, ndim=2)
+            base = model.removesuffix("-fixed")
+            style = "--" if model.endswith("-fixed") else "-"
+            label = display_name(base) + (" (fast before: 20 000 fixed steps)" if model.endswith("-fixed") else "")
+            ax.plot(pts[:, 0], pts[:, 1], style, color=model_colour(base), marker=model_marker(base), markersize=3,
+                    label=label)
+        if "mlp" in rows:
+            ax.axhline(_finite_scalar("mlp val", rows["mlp"]["val_rms"]), color=model_colour("mlp"), linestyle=":",
+                       linewidth=1.0, label="MLP final validation")
+        ax.set_xscale("log")
+        ax.set_xlabel("wall seconds from the call of the fit")
+        ax.set_ylabel("validation RMS, overall (best so far)")
+        ax.set_title(name)
+        ax.legend(fontsize=7, framealpha=0.9)
+        _style_axes(ax)
+    ax = axes[-1]
+    rows = result.get("scaling", {}).get("rows", [])
+    if rows:
+        windows = _finite("train_windows", [r["train_windows"] for r in rows])
+        for model in rows[0]["fit_s"]:
+            seconds = _finite(f"{model} fit_s", [r["fit_s"][model] for r in rows])
+            ax.plot(windows, seconds, color=model_colour(model), marker=model_marker(model), markersize=4,
+                    label=display_name(model))
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.legend(fontsize=7, framealpha=0.9)
+    ax.set_xlabel("training windows")
+    ax.set_ylabel("fit seconds")
+    ax.set_title("fit time against data size")
+    _style_axes(ax)
+    return _save(fig, path)

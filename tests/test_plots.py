@@ -201,6 +201,24 @@ def test_horizon_sweep_and_rollout_error(tmp_path, captured):
         plots.rollout_error(h, {"relu-net": np.array([1.0, np.nan, 1.0, 1.0])}, tmp_path / "bad.png")
 
 
+def test_time_to_accuracy_draws_every_curve_and_the_mlp_line(tmp_path, captured):
+    rows = {"mlp": {"curve": [(5.0, 1.4), (30.0, 1.0)], "val_rms": 1.0, "fit_s": 35.0},
+            "relu-net": {"curve": [(15.0, 0.85), (40.0, 0.7), (70.0, 0.65)], "val_rms": 0.65, "fit_s": 75.0},
+            "relu-net-fixed": {"curve": [(float("nan"), 1.08), (43.0, 0.79), (311.0, 0.65)], "val_rms": 0.65,
+                               "fit_s": 320.0}}
+    result = {"airframes": {"n9": rows}, "scaling": {"rows": [
+        {"train_windows": 9000, "fit_s": {"mlp": 10.0, "relu-net": 60.0}},
+        {"train_windows": 150000, "fit_s": {"mlp": 35.0, "relu-net": 75.0}}]}}
+    plots.time_to_accuracy(result, tmp_path / "t.png")
+    curves, scaling = captured[0].axes
+    assert len(curves.lines) == 4  # three models and the MLP's final validation line
+    np.testing.assert_allclose(curves.lines[2].get_xdata(), [43.0, 311.0])  # an unknown time is left out
+    assert curves.lines[3].get_ydata()[0] == 1.0
+    assert len(scaling.lines) == 2 and scaling.get_xscale() == "log"
+    with pytest.raises(ValueError, match="no data sets"):
+        plots.time_to_accuracy({"airframes": {}}, tmp_path / "e.png")
+
+
 # --------------------------------------------------------------------------------------------- shared
 
 

@@ -59,6 +59,8 @@ PRESETS = {
     "tiny": SimPreset(name="tiny", parts_per_maneuver=_spread(2 * len(NAMES)), chunk_size=2 * len(NAMES)),
     # The paper's size: 629 parts of 10 s = 6290 s over 19 maneuvers (Sec. V-A).
     "paper": SimPreset(name="paper", parts_per_maneuver=_spread(629), chunk_size=160),
+    # Four times the paper's data (make bench's fit time against data size).
+    "paper-4x": SimPreset(name="paper-4x", parts_per_maneuver=_spread(4 * 629), chunk_size=160),
 }
 # The same with exact states logged and flown on (no sensors): for tests and ablations.
 PRESETS.update({f"{k}-exact": dataclasses.replace(v, name=f"{k}-exact", measurement="exact")
