@@ -139,6 +139,9 @@ class ReluRecipe:
     # Wall-clock budget of the whole fit in seconds (None: run `steps`): N, the ridge λ and the
     # number of steps are chosen on validation within it (helijax.training.relu_budget).
     budget_s: float | None = None
+    # Budget runs take at most this many passes over the training windows (None: no cap): the schedule's
+    # length follows the data (fast: 15, which the paper's data size reaches at its 5 000 steps of 400).
+    max_epochs: float | None = None
     # The budget steps N down its grid while fewer than this fraction of ``steps`` would fit (at the
     # paper's data size N = 1000 with all its steps validates as well as N = 2500 and costs 0.4 of a step).
     budget_min_fraction: float = 0.9
@@ -159,6 +162,8 @@ class ReluRecipe:
             raise HelijaxError(f"ridge λ grid must be finite numbers ≥ 0 (got {self.ridge_lambdas})")
         if self.budget_s is not None:
             _positive_finite("budget (seconds)", self.budget_s)
+        if self.max_epochs is not None:
+            _positive_finite("max epochs", self.max_epochs)
         if not 0.0 <= self.budget_min_fraction <= 1.0:
             raise HelijaxError(f"budget_min_fraction must lie in [0, 1] (got {self.budget_min_fraction})")
         if self.schedule == "cosine" and self.warmup_steps >= self.steps:
@@ -212,7 +217,7 @@ def fast_recipe(**overrides) -> ReluRecipe:
     base = ReluRecipe(name="fast", steps=5_000, batch_size=400, optimizer="adam", learning_rate=2e-3,
                       schedule="cosine", warmup_steps=500, standardise=True, unit_gain=True, eval_every=500,
                       chunk=100, checkpoint_every=1_000, matmul_dtype="bfloat16", base="auto", output_init="ridge",
-                      ridge_rows=8192, val_rows=8192, patience=5, budget_s=FAST_BUDGET_S)
+                      ridge_rows=8192, val_rows=8192, patience=5, budget_s=FAST_BUDGET_S, max_epochs=15.0)
     return dataclasses.replace(base, **overrides)
 
 

@@ -370,8 +370,7 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
     # the best helijax model that fits in no more time than the MLP (a user's budget)
     quick = max((m for m in metrics if m != "mlp" and seconds[m] <= seconds["mlp"]), key=lambda m: mean_imp[m])
     return {"train_parts": prepared.splits["train"].parts.num_parts, "relu_choice": choice,
-            "test_rms": {m: e["rms"] for m, e in
-                                                                                   metrics.items()},
+            "test_rms": {m: e["rms"] for m, e in metrics.items()},
             "improvement_pct": imp, "mean_improvement_pct": mean_imp,
             "mean_improvement_fv_pct": {m: means[m]["f_v"] for m in metrics}, "fit_s": seconds,
             "rollout": {m: _rollout_summary(e["rollout"]) for m, e in metrics.items()},

@@ -158,3 +158,11 @@ def test_fit_budget_s_writes_the_choice_and_the_curve_to_model_json(toy_parts, t
     fit = json.loads((run / "model.json").read_text())["fit"]
     assert fit["choice"]["budget"]["hidden_units"] in relu_budget.unit_grid(8)
     assert fit["val_curve"] and fit["val_curve"][0]["step"] == 0 and len(fit["val_curve"][0]["val"]) == 6
+
+
+def test_the_schedule_follows_the_data_size():
+    r = configs.fast_recipe()
+    assert relu_budget.step_cap(r, 148_506) == r.steps  # the paper's data: the whole schedule
+    assert relu_budget.step_cap(r, 9_000) == 300  # 15 passes over 9 000 windows of 400, whole chunks of 100
+    assert relu_budget.step_cap(r, 10) == r.chunk
+    assert relu_budget.step_cap(configs.paper_recipe(), 10) == configs.paper_recipe().steps  # no cap

@@ -16,7 +16,9 @@ the run after the closed-form base, so that the whole fit takes about S seconds:
    kept; the n with the lowest overall validation RMS (f units, the paper's
    overall) is chosen, so a smaller n or a larger λ wins where the data over-fits.
 3. **Steps.** A timed trial at that n gives the steps that fit in what is left
-   (the cosine schedule is fitted to that length), at most ``recipe.steps``.
+   (the cosine schedule is fitted to that length), at most ``recipe.steps`` and at
+   most ``recipe.max_epochs`` passes over the training windows (:func:`step_cap`:
+   a small data set gets the schedule it needs, not the whole budget).
 4. **Training** starts from the chosen ridge output layer (``output_init``; its
    λ · mean unit power stays on as an L2 penalty on w, the ridge's objective),
    validates on the fixed subsample every ``eval_every`` steps, stops early after
@@ -131,6 +133,15 @@ def time_step(step_fn, repeats: int = 2) -> float:
         jax.block_until_ready(step_fn())
         seconds = time.perf_counter() - t0
     return seconds
+
+
+def step_cap(recipe: ReluRecipe, num_examples: int) -> int:
+    """``recipe.steps``, or fewer where ``recipe.max_epochs`` passes over ``num_examples`` windows take fewer
+    (whole chunks, at least one): a small data set gets a schedule as long as it needs, not the budget's."""
+    if recipe.max_epochs is None:
+        return recipe.steps
+    steps = int(recipe.max_epochs * num_examples / recipe.batch_size) // recipe.chunk * recipe.chunk
+    return int(min(recipe.steps, max(recipe.chunk, steps)))
 
 
 def steps_within(seconds: float, step_s: float, recipe: ReluRecipe) -> int:

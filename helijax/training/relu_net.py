@@ -402,6 +402,7 @@ def plan_budget(heads, data, val_train, val, recipe: ReluRecipe, key, run_key, s
     ``-> {"recipe", "heads", "l2" [H] or None, "record"}``; a resumed run
     (``checkpoints`` holding a plan) replays the saved N and steps.
     """
+    recipe = dataclasses.replace(recipe, steps=relu_budget.step_cap(recipe, data.index.shape[0]))
     counts = relu_budget.unit_grid(recipe.hidden_units)
     timing = {}
 
