@@ -8,6 +8,7 @@ import os
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -245,18 +246,35 @@ def test_a_fit_that_fails_before_its_first_checkpoint_leaves_nothing(data_dir, t
     assert "refusing" in one_line(args, capsys) and (mine / "notes.txt").read_text() == "keep"
 
 
-def test_best_on_validation_includes_the_untrained_start(small):
-    recipe, data, val = small
-    lr_too_high = dataclasses.replace(recipe, learning_rate=3.0, warmup_steps=0)
-    state = relu_net.init_state(relu_net.init_heads(data, lr_too_high, jax.random.PRNGKey(1)), lr_too_high)
-    try:
-        result = loop.train(relu_net.Trainer(lr_too_high, data, val), state, jax.random.PRNGKey(2), progress=False)
-    except loop.TrainingDiverged:
-        return  # stopped: nothing worse than the start can be saved either
-    start = np.asarray(result.history[0]["val"])
-    assert result.history[0]["step"] == 0
-    assert np.all(result.best_score <= start)
-    assert np.any(result.best_step == 0) or np.all(result.best_score < start)
+class _WorseningTrainer:
+    """Every step moves group 0 slowly away from its optimum and group 1 towards it (validation |params − target|,
+    slowly enough that group 0 never trips the ×10 blow-up guard)."""
+
+    has_validation = True
+
+    def __init__(self):
+        self.schedule = loop.Schedule(name="worsening", steps=40, chunk=10, eval_every=10, checkpoint_every=40,
+                                      groups=2)
+
+    def advance(self, state, run_key, length):
+        params = state.params + jnp.asarray([0.05, -1.0]) * length
+        return state.replace(step=state.step + length, params=params), {"loss": jnp.ones((length, 2))}
+
+    def validate(self, params):
+        return np.abs(np.asarray(params) - np.asarray([-1.0, -35.0]))
+
+    def summary(self, metrics):
+        return {}
+
+
+def test_best_on_validation_includes_the_untrained_start():
+    """Group 0 only gets worse, so its best is the untrained start; group 1 keeps improving until step 30."""
+    state = loop.TrainState(step=jnp.zeros((), jnp.int32), params=jnp.zeros(2), opt_state=())
+    result = loop.train(_WorseningTrainer(), state, jax.random.PRNGKey(0), progress=False)
+    assert result.history[0]["step"] == 0 and result.history[0]["val"] == [1.0, 35.0]
+    assert result.best_step.tolist() == [0, 30]
+    np.testing.assert_array_equal(np.asarray(result.best_params), [0.0, -30.0])
+    np.testing.assert_array_equal(result.best_score, [1.0, 5.0])
 
 
 # ----------------------------------------------------------------------------- arguments
