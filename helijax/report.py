@@ -305,6 +305,16 @@ def fine_tune_lines(summary: dict) -> list[str]:
             f"the one-step start's; the start scores 1): {_f(score, 3)}; saved: {ms['kept']}."]
 
 
+def _budget_words(choice) -> str:
+    """How a budgeted relu-net chose its N and steps, for the report's first line ('' when it had no budget)."""
+    plan = (choice or {}).get("budget")
+    if not plan:
+        return ""
+    lam = sorted(set(plan["lam"]))
+    return (f", chosen within its budget on validation from the affordable N {list(plan['ridge_counts'])}, "
+            f"ridge λ {', '.join(f'{v:g}' for v in lam)}")
+
+
 def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
     """Write ``run_dir/report.md`` from the run's metrics and study summary; returns its path."""
     paper = PAPER_NUMBERS
@@ -317,7 +327,8 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
         f"Data: `{summary['data']}` — {summary['num_parts']} parts; split by part "
         f"{summary['split_parts']} ({summary['split_examples']} examples); {summary['dropped_parts']} parts "
         f"too short for H dropped. {protocol['rate_hz']:g} Hz, H = {protocol['horizon_s']:g} s. ReLU recipe "
-        f"`{summary['recipe']['name']}` ({summary['recipe']['steps']} steps, N = {summary['recipe']['hidden_units']}). "
+        f"`{summary['recipe']['name']}` ({summary['recipe']['steps']} steps, N = {summary['recipe']['hidden_units']}"
+        f"{_budget_words(summary.get('relu_choice'))}). "
         f"Device: {summary['device']}. Maneuver labels are used for reporting only.",
         "",
         "## Headline (test split)",

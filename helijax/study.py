@@ -205,7 +205,7 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
     with outputs.staged(run_dir, "report", overwrite=overwrite) as tmp:
         stages.run("baselines (Eq. 3-5, extended Linear Lag)", fit_baselines, prepared, config, res)
         main_recipe = config.recipe(recipe)
-        relu_params, relu_report, relu_s = stages.run(f"relu-net (N = {main_recipe.hidden_units}, {recipe})",
+        relu_params, relu_report, relu_s = stages.run(f"relu-net ({relu_stage_label(main_recipe)})",
                                                       sweeps.fit_relu, prepared, main_recipe,
                                                       jax.random.fold_in(key, 1), progress)
         res.add("relu-net", models.get("relu-net"), relu_params, relu_report.config)
@@ -236,7 +236,8 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
             figs["mpc"] = str(plots.mpc_trajectories(mpc.figure_data(extra["mpc"], mpc_flights),
                                                      os.path.join(tmp, "mpc.png")))
         run_paths = res.save_runs(os.path.join(tmp, "runs"), {"path": data_path, "sha256": runs.data_hash(data_path)})
-        summary = {"config": dataclasses.asdict(config), "seed": seed, "recipe": dataclasses.asdict(main_recipe),
+        summary = {"config": dataclasses.asdict(config), "seed": seed, "recipe": dataclasses.asdict(relu_report.config),
+                   "relu_choice": relu_report.choice,
                    "data": data_path, "data_meta": parts.meta, "num_parts": parts.num_parts,
                    "split_parts": {k: s.parts.num_parts for k, s in prepared.splits.items()},
                    "split_examples": {k: s.num_examples for k, s in prepared.splits.items()},
@@ -258,6 +259,13 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
             json.dump(outputs.jsonable(summary), fh, indent=1)
     print(f"report: {os.path.join(run_dir, 'report.md')}  (total {sum(stages.seconds.values()) / 60:.1f} min)")
     return run_dir
+
+
+def relu_stage_label(recipe) -> str:
+    """The relu-net stage's recipe in words: its N, or the budget that chooses N."""
+    if recipe.budget_s is None:
+        return f"N = {recipe.hidden_units}, {recipe.name}"
+    return f"{recipe.name}: N ≤ {recipe.hidden_units} and steps chosen within {recipe.budget_s:g} s"
 
 
 def fit_baselines(prepared, config: StudyConfig, res: Results) -> None:

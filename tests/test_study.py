@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from helijax import configs, runs, study, sweeps
+from helijax import configs, report, runs, study, sweeps
 from helijax.data import dataset
 
 CI = configs.tiny()
@@ -144,3 +144,14 @@ def test_init_ablation_arm_backs_off_until_stable(monkeypatch):
     arm = sweeps._stable_arm(None, None, dataclasses.replace(recipe, learning_rate=10.0), None, None,
                              retries=1, backoff=0.1, progress=False)
     assert np.allclose(tried, [10.0, 1.0]) and arm["val_rms"] is None and "blew up" in arm["diverged"]
+
+
+def test_budgeted_relu_stage_and_report_name_what_chose_n():
+    fixed = configs.paper().recipe("paper")
+    assert study.relu_stage_label(fixed) == "N = 2500, paper"
+    budgeted = configs.paper().recipe("fast")
+    label = study.relu_stage_label(budgeted)
+    assert label.startswith("fast: N ≤ 2500") and f"{budgeted.budget_s:g} s" in label
+    assert report._budget_words(None) == "" and report._budget_words({"lambdas": [1.0]}) == ""
+    words = report._budget_words({"budget": {"ridge_counts": [1000, 500], "lam": [0.1, 1.0, 0.1]}})
+    assert "[1000, 500]" in words and "λ 0.1, 1" in words
