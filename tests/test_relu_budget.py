@@ -107,9 +107,16 @@ def test_unit_grid_and_steps_within():
 
 def test_budgeted_fit_records_its_plan_and_stays_within_the_grid(prepared):
     recipe = configs.tiny_recipe(hidden_units=12, budget_s=30.0, val_rows=64, patience=2, steps=400,
-                                 budget_min_fraction=0.25, output_init="ridge")
+                                 budget_min_fraction=0.25, output_init="ridge", matmul_dtype="bfloat16")
     params, report = relu_net.fit(prepared, recipe, jax.random.PRNGKey(0), progress=False)
     plan = report.choice["budget"]
+    # bf16 and fp32 were both timed (unless this backend cannot run bf16 at all), and the faster one ran
+    assert report.config.matmul_dtype == plan["matmul_dtype"] in configs.MATMUL_DTYPES
+    if plan["dtype_step_ms"]:
+        assert set(plan["dtype_step_ms"]) == {"bfloat16", "float32"}
+        assert plan["matmul_dtype"] == relu_budget.faster_dtype(plan["dtype_step_ms"], "bfloat16")
+    else:
+        assert plan["matmul_dtype"] == "float32"
     assert plan["hidden_units"] in relu_budget.unit_grid(12) == tuple(plan["unit_counts"])
     assert report.config.hidden_units == plan["hidden_units"] == params["heads"]["W"].shape[-1]
     assert plan["steps"] <= 400 and plan["steps"] % recipe.chunk == 0
@@ -127,6 +134,13 @@ def test_the_deadline_stops_a_run_and_validates_its_last_chunk(prepared):
     result = loop.train(trainer, relu_net.init_state(heads, recipe), jax.random.PRNGKey(1), progress=False)
     last = result.history[-1]
     assert last["step"] == recipe.chunk and last.get("stopped_at_deadline") and "val" in last
+
+
+def test_float32_replaces_bf16_only_where_clearly_faster():
+    assert relu_budget.faster_dtype({"bfloat16": 1.0, "float32": 0.95}, "bfloat16") == "bfloat16"
+    assert relu_budget.faster_dtype({"bfloat16": 1.0, "float32": 0.6}, "bfloat16") == "float32"
+    assert relu_budget.faster_dtype({"bfloat16": 1.0}, "bfloat16") == "bfloat16"
+    assert relu_budget.faster_dtype({"float32": 1.0, "bfloat16": 0.1}, "float32") == "float32"
 
 
 def test_steps_given_turn_the_budget_off():

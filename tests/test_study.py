@@ -154,4 +154,7 @@ def test_budgeted_relu_stage_and_report_name_what_chose_n():
     assert label.startswith("fast: N ≤ 2500") and f"{budgeted.budget_s:g} s" in label
     assert report._budget_words(None) == "" and report._budget_words({"lambdas": [1.0]}) == ""
     words = report._budget_words({"budget": {"ridge_counts": [1000, 500], "lam": [0.1, 1.0, 0.1]}})
-    assert "[1000, 500]" in words and "λ 0.1, 1" in words
+    assert "[1000, 500]" in words and "λ 0.1, 1" in words and "matmuls" not in words
+    words = report._budget_words({"budget": {"ridge_counts": [500], "lam": [0.1], "matmul_dtype": "float32",
+                                             "dtype_step_ms": {"bfloat16": 45.0, "float32": 30.0}}})
+    assert "float32 matmuls, the faster here (bfloat16 45.0 ms, float32 30.0 ms a step)" in words

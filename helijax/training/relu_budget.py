@@ -3,6 +3,10 @@
 ``fit relu-net --budget-s S`` (and the ``fast`` recipe, whose default it is) plans
 the run after the closed-form base, so that the whole fit takes about S seconds:
 
+0. **The step's arithmetic.** The recipe's bf16 matmuls pay off only on a CPU
+   with bf16 matmul units; elsewhere (an AVX2-only machine) they run slower
+   than fp32. At the smallest n the step is timed in both, and fp32 replaces
+   bf16 where it is at least ``1 − DTYPE_MARGIN`` faster (:func:`faster_dtype`).
 1. **What the budget affords.** One timed trial at the smallest n of the grid
    (``UNIT_FRACTIONS`` × N) gives a step's time; a step costs at most ∝ n, so
    scaling it is a conservative estimate for the larger n. The n that can still
@@ -24,8 +28,8 @@ the run after the closed-form base, so that the whole fit takes about S seconds:
    validates on the fixed subsample every ``eval_every`` steps, stops early after
    ``patience`` checks without a new best, and stops at the plan's deadline.
 
-Timing makes the step count depend on the machine: the plan (n, λ, steps, the
-ridge table, the step times) is returned, saved in ``model.json`` and beside the
+Timing makes the step count and dtype depend on the machine: the plan (n, λ,
+steps, dtype, the ridge table, the step times) is returned, saved in ``model.json`` and beside the
 checkpoints, and a resumed run replays it.
 
 Axis legend: K unit counts, L λ values, H heads, N units.
@@ -46,7 +50,8 @@ from helijax.configs import ReluRecipe
 from helijax.training import relu_ridge
 
 UNIT_FRACTIONS = (1.0, 0.4, 0.2)  # n tried, as fractions of recipe.hidden_units (largest first)
-TIMED_STEPS = 50  # steps of the timed trial call (thrown away; its first call compiles)
+DTYPE_MARGIN = 0.9  # fp32 replaces the recipe's bf16 where its step takes at most this fraction of bf16's
+TIMED_STEPS = 50  # steps of the one timed trial call (compiled ahead of time, thrown away)
 FINAL_CHECK_FACTOR = 3.5  # the final fp32 check on the whole split costs about this × one subsample check per window
 
 
@@ -63,11 +68,21 @@ class Plan:
     ridge_val_rms: list  # [K, L, H] validation RMS (f units) of every (n, λ) ridge output layer
     ridge_overall: list  # [K] overall validation RMS of each n at its per-head best λ
     step_ms: dict  # {n: measured ms per step, validation share included} of the n timed
+    matmul_dtype: str  # the step's matmul operands: the recipe's, or float32 where that was faster
+    dtype_step_ms: dict  # {dtype: ms per step at the smallest n} of the dtypes timed ({} when only one ran)
     planned_s: float  # seconds left for training when the plan was made (training stops there)
     planned_at_s: float  # seconds into the fit when the plan was made
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def faster_dtype(step_s_by_dtype: dict, preferred: str) -> str:
+    """``preferred``, unless float32's timed step takes at most ``DTYPE_MARGIN`` of its time."""
+    fp32 = step_s_by_dtype.get("float32")
+    if preferred == "float32" or fp32 is None or fp32 > DTYPE_MARGIN * step_s_by_dtype[preferred]:
+        return preferred
+    return "float32"
 
 
 def unit_grid(num_units: int) -> tuple[int, ...]:

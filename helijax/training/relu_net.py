@@ -306,8 +306,7 @@ def runnable_recipe(recipe: ReluRecipe, state: TrainState, data: TrainData, key,
         jax.block_until_ready(scan_steps(state, batches, recipe, mesh))
         return recipe
     except jax.errors.JaxRuntimeError as err:
-        warnings.warn(f"{jax.devices()[0].device_kind} cannot run the {recipe.matmul_dtype} step "
-                      f"({str(err).splitlines()[0][:120]}); training with float32 matmuls instead", stacklevel=2)
+        _warn_fp32(recipe, err)
         return dataclasses.replace(recipe, matmul_dtype="float32")
 
 
@@ -380,7 +379,8 @@ def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, m
     state = init_state(heads, recipe)
     if mesh is not None:
         state = parallel.replicate(mesh, state)
-    recipe = runnable_recipe(recipe, state, data, key_run, mesh)
+    if not (choice and "budget" in choice):  # a plan's timed trials have run this very step already
+        recipe = runnable_recipe(recipe, state, data, key_run, mesh)
     setup_s = time.perf_counter() - started
     if choice is not None and "budget" in choice:  # what is left of the plan's training time, from now
         deadline_s = max(0.0, choice["budget"]["planned_s"] - (setup_s - choice["budget"]["planned_at_s"]))
@@ -404,16 +404,16 @@ def plan_budget(heads, data, val_train, val, recipe: ReluRecipe, key, run_key, s
     """
     recipe = dataclasses.replace(recipe, steps=relu_budget.step_cap(recipe, data.index.shape[0]))
     counts = relu_budget.unit_grid(recipe.hidden_units)
-    timing = {}
+    saved = relu_budget.load_plan(checkpoints)  # a resumed run: the n, steps and dtype it was planned with
+    recipe, timing, dtype_ms = _choose_dtype(heads, counts[-1], data, val_train, recipe, run_key, mesh, saved)
 
-    def trial(n):
-        timing[n] = _timed_trial(heads, n, data, val_train, recipe, run_key, mesh)
+    def trial(n):  # each n is timed once
+        if n not in timing:
+            timing[n] = _timed_trial(heads, n, data, val_train, recipe, run_key, mesh)
         return _per_step_s(timing[n], recipe)
 
-    trial(counts[-1])
     final_s = _final_check_s(timing[counts[-1]][2], val_train, val)
     left_s = lambda: recipe.budget_s - (time.perf_counter() - started) - final_s  # noqa: E731
-    saved = relu_budget.load_plan(checkpoints)  # a resumed run: the n and steps it was planned with
     if saved is None:
         affordable = relu_budget.affordable(counts, trial, left_s, recipe)
     else:
@@ -437,11 +437,29 @@ def plan_budget(heads, data, val_train, val, recipe: ReluRecipe, key, run_key, s
         unit_counts=tuple(int(c) for c in counts), ridge_counts=tuple(int(c) for c in affordable),
         ridge_val_rms=[] if table is None else np.asarray(table["rms_f"]).tolist(),
         ridge_overall=[] if table is None else np.asarray(table["overall"]).tolist(),
-        step_ms={int(c): 1e3 * _per_step_s(t, recipe) for c, t in timing.items()}, planned_s=float(left_s()),
-        planned_at_s=float(time.perf_counter() - started))
+        step_ms={int(c): 1e3 * _per_step_s(t, recipe) for c, t in timing.items()}, matmul_dtype=recipe.matmul_dtype,
+        dtype_step_ms=dtype_ms, planned_s=float(left_s()), planned_at_s=float(time.perf_counter() - started))
     relu_budget.save_plan(checkpoints, plan)
     return {"recipe": relu_budget.planned_recipe(timing[n][0], n, steps), "heads": heads, "l2": l2_H,
             "record": plan.as_dict()}
+
+
+def _choose_dtype(heads, n: int, data, val_train, recipe: ReluRecipe, run_key, mesh=None, saved=None):
+    """The step's matmul dtype (:func:`relu_budget.faster_dtype`), timed at ``n``:
+    ``-> (recipe in that dtype, {n: its timed trial}, {dtype: ms per step})``; a resumed run keeps its plan's."""
+    if saved is not None and "matmul_dtype" in saved:
+        recipe = dataclasses.replace(recipe, matmul_dtype=saved["matmul_dtype"])
+    trials = {recipe.matmul_dtype: _timed_trial(heads, n, data, val_train, recipe, run_key, mesh)}
+    if trials[recipe.matmul_dtype][0].matmul_dtype != recipe.matmul_dtype:  # the backend cannot run it at all
+        recipe = dataclasses.replace(recipe, matmul_dtype="float32")
+        return recipe, {n: trials.popitem()[1]}, {}
+    if saved is None and recipe.matmul_dtype != "float32":
+        fp32 = dataclasses.replace(recipe, matmul_dtype="float32")
+        trials["float32"] = _timed_trial(heads, n, data, val_train, fp32, run_key, mesh)
+    step_s = {dtype: _per_step_s(t, recipe) for dtype, t in trials.items()}
+    dtype = relu_budget.faster_dtype(step_s, recipe.matmul_dtype)
+    ms = {d: 1e3 * v for d, v in step_s.items()} if len(trials) > 1 else {}
+    return dataclasses.replace(recipe, matmul_dtype=dtype), {n: trials[dtype]}, ms
 
 
 def _per_step_s(timed, recipe: ReluRecipe) -> float:
@@ -475,21 +493,38 @@ def _planned_heads(heads, table, counts, n: int, pick_H, recipe: ReluRecipe):
 
 def _timed_trial(heads, n: int, data, val_train, recipe: ReluRecipe, run_key, mesh=None):
     """``-> (recipe at n, seconds per step, seconds per validation check)``, timed on thrown-away calls
-    (drawing the minibatches included)."""
+    (drawing the minibatches included); a bf16 step this backend cannot run falls back to fp32, as in
+    :func:`runnable_recipe`."""
     trial = relu_budget.planned_recipe(recipe, n, recipe.steps)
     state = init_state(relu_budget.truncate(heads, n), trial)
-    trial = runnable_recipe(trial, state, data, run_key, mesh)
-    length = relu_budget.TIMED_STEPS
-
-    def run():
-        batches = draw_batches(data, run_key, state.step, trial.batch_size, length, trial.matmul_dtype)
-        return scan_steps(state, batches, trial, mesh)
-
-    step_s = relu_budget.time_step(run) / length
+    try:
+        step_s = _warm_step_s(state, data, trial, run_key, mesh)
+    except jax.errors.JaxRuntimeError as err:
+        _warn_fp32(trial, err)
+        trial = dataclasses.replace(trial, matmul_dtype="float32")
+        step_s = _warm_step_s(state, data, trial, run_key, mesh)
     check_s = 0.0
     if val_train is not None:
         check_s = relu_budget.time_step(lambda: residual_rms(state.params, val_train, matmul_dtype=trial.matmul_dtype))
     return trial, step_s, check_s
+
+
+def _warm_step_s(state, data, recipe: ReluRecipe, run_key, mesh=None) -> float:
+    """Seconds per step of one call drawing and scanning ``TIMED_STEPS`` minibatches, both compiled ahead of
+    time, so that the one call timed is warm and no steps run only to compile."""
+    length = relu_budget.TIMED_STEPS
+    draw = draw_batches.lower(data, run_key, state.step, batch_size=recipe.batch_size, length=length,
+                              dtype=recipe.matmul_dtype).compile()
+    batches = draw(data, run_key, state.step)
+    scan = scan_steps.lower(state, batches, recipe=recipe, mesh=mesh).compile()
+    t0 = time.perf_counter()
+    jax.block_until_ready(scan(state, draw(data, run_key, state.step)))
+    return (time.perf_counter() - t0) / length
+
+
+def _warn_fp32(recipe: ReluRecipe, err) -> None:
+    warnings.warn(f"{jax.devices()[0].device_kind} cannot run the {recipe.matmul_dtype} step "
+                  f"({str(err).splitlines()[0][:120]}); training with float32 matmuls instead", stacklevel=3)
 
 
 def never_worse_than_base(params, val):
