@@ -347,7 +347,9 @@ def generality_line(prepared, config: StudyConfig, key) -> dict:
                                                  jax.random.fold_in(key, i))
             seconds[name] = seconds["relu-net"] + time.perf_counter() - t0
         else:
-            params, report = training.fit(name, prepared, cfgs.get(name, config.linear), jax.random.fold_in(key, i))
+            # on a copy without the line's earlier fits: each fit time is what fitting that model alone costs
+            params, report = training.fit(name, pipeline.without_fits(prepared), cfgs.get(name, config.linear),
+                                          jax.random.fold_in(key, i))
             seconds[name] = time.perf_counter() - t0
             if name == "relu-net":
                 choice = relu_choice(report)

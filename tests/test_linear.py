@@ -10,7 +10,8 @@ import pytest
 from helijax import configs, features, models, training
 from helijax.data import pipeline
 from helijax.errors import HelijaxError
-from helijax.models import linear
+from helijax.models import linear, relu
+from helijax.sweeps import keep_training_parts
 
 K = 4  # lags in the synthetic tests (window of 5 samples)
 
@@ -328,3 +329,21 @@ def test_mixed_base_takes_each_component_from_its_best_candidate(toy_parts):
     back = linear.from_arrays(*linear.to_arrays(mixed))
     np.testing.assert_array_equal(back.coef, mixed.coef)
     assert back.model == mixed.model
+
+
+def test_each_closed_form_fit_runs_once_per_data_set(toy_parts, monkeypatch):
+    """The base of relu-net and relu-deep and the baseline rows share one fit per (data, model, config)."""
+    prep = pipeline.prepare(toy_parts, 50.0, 0.1, 0)
+    fitted = []  # the model of every normal-equations build on a training split
+    real = linear.normal_equations
+    monkeypatch.setattr(linear, "normal_equations", lambda model, K, split, *a: (
+        fitted.append(model) if split is prep.splits["train"] else None) or real(model, K, split, *a))
+    ql = training.fit("quadratic-lag", prep)[0]
+    assert relu.base_fit(prep).coef.shape == ql.coef.shape  # relu-net's paper base: the baseline row's fit
+    relu.base_fit(prep, base="auto")
+    assert linear.fit(prep, model="quadratic-lag") is ql
+    assert fitted == ["quadratic-lag", "linear-lag", "linear-lag-states"]
+    linear.fit(prep, dataclasses.replace(configs.LinearConfig(), ridge=1.0), model="quadratic-lag")
+    assert fitted[-1] == "quadratic-lag" and len(fitted) == 4  # another config is another fit
+    half = keep_training_parts(prep, 0.5, 0)
+    assert half.fits == {} and linear.fit(half, model="quadratic-lag") is not ql  # other data: fitted anew

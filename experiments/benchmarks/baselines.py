@@ -48,7 +48,7 @@ def worker(model: str, data_dir: str, repeats: int) -> dict:
         if r == repeats - 1:
             tracemalloc.start()  # numpy-side allocations of one fit (XLA buffers are not traced)
         t0 = time.perf_counter()
-        params, _ = training.fit(model, prepared)
+        params, _ = training.fit(model, pipeline.without_fits(prepared))  # each repeat fits anew
         times.append(time.perf_counter() - t0)
     numpy_peak = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()

@@ -60,7 +60,7 @@ def timed_fit(name: str, prepared, config, key) -> dict:
     t0 = time.perf_counter()
     on_chunk = lambda step: ticks.__setitem__(step, time.perf_counter() - t0)  # noqa: E731
     fitter = {"relu-net": relu_net.fit, "relu-deep": relu_deep.fit, "mlp": mlp_training.fit}[name]
-    params, report = fitter(prepared, config, key, progress=False, on_chunk=on_chunk)
+    params, report = fitter(pipeline.without_fits(prepared), config, key, progress=False, on_chunk=on_chunk)
     fit_s = time.perf_counter() - t0
     start_s = getattr(report, "setup_s", None) or math.nan  # when the untrained start was ready (relu-net says)
     best, curve = None, []
@@ -127,7 +127,8 @@ def scaling(config, key, quick: bool) -> dict:
         row = {"data": label, "train_windows": prepared.splits["train"].num_examples, "fit_s": {}}
         for name in CLOSED + tuple(trained):
             t0 = time.perf_counter()
-            fit_model(name, prepared, trained.get(name, config.linear), jax.random.fold_in(key, 9))
+            cfg = trained.get(name, config.linear)
+            fit_model(name, pipeline.without_fits(prepared), cfg, jax.random.fold_in(key, 9))
             row["fit_s"][name] = time.perf_counter() - t0
         print(f"  {label}: " + ", ".join(f"{m} {s:.1f} s" for m, s in row["fit_s"].items()), flush=True)
         rows.append(row)

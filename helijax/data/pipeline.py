@@ -139,6 +139,16 @@ class Prepared:
     seed: int = 0  # seed of the split by part
     split_sizes: tuple[int, int, int] = PROTOCOL.split  # the train / val / test proportions it was split with
     control_names: tuple[str, ...] = ()  # names of the control channels (columns of u)
+    # closed-form fits of these splits, (model, LinearConfig) -> (train, val, LinearParams), filled by
+    # helijax.models.linear.fit so that each is fitted once however many models build on it; never copied
+    # by dataclasses.replace (init=False), so a changed data set starts empty
+    fits: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
+
+
+def without_fits(prepared: Prepared) -> Prepared:
+    """``prepared`` with an empty memo of closed-form fits: a fit timed on it pays for its own base, as a fit
+    run alone would (benchmarks and the generality table's fit times)."""
+    return dataclasses.replace(prepared)
 
 
 def prepare(parts: Parts, rate_hz: float = PROTOCOL.rate_hz, horizon_s: float = PROTOCOL.horizon_s, seed: int = 0,

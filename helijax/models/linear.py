@@ -254,9 +254,20 @@ def fit(prepared, config: LinearConfig | None = None, *, model: str) -> LinearPa
     validation split (:func:`choose_ridge`); labels of the test split are never used.
     """
     config = (config or LinearConfig()).validate()
+    train, val = prepared.splits["train"], prepared.splits.get("val")
+    memo = getattr(prepared, "fits", None)  # fitted once per data set (pipeline.Prepared.fits)
+    hit = None if memo is None else memo.get((model, config))
+    if hit is not None and hit[0] is train and hit[1] is val:
+        return hit[2]
+    params = _fit(prepared, config, model, train, val)
+    if memo is not None:
+        memo[(model, config)] = (train, val, params)
+    return params
+
+
+def _fit(prepared, config: LinearConfig, model: str, train, val) -> LinearParams:
     t0 = time.perf_counter()
     K = model_lags(model, prepared, config)
-    train, val = prepared.splits["train"], prepared.splits.get("val")
     G, B, yy, n = normal_equations(model, K, train, config.chunk_examples)
     if config.ridge is None and val is not None and val.num_examples > 0:
         C, info = choose_ridge(G, B, n, normal_equations(model, K, val, config.chunk_examples), config)
