@@ -23,46 +23,20 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from helijax import outputs
+from helijax.dynamics import F_NAMES
+from helijax.models import MODEL_NAMES
+from helijax.models import find as find_model
 
 DPI = 150
 
-# One colour (Okabe-Ito, colour-blind safe) and one marker per model, used by every figure so a model
-# looks the same everywhere. Linear Accel is blue as in the paper's Fig. 5.
-MODEL_COLOURS: dict[str, str] = {
-    "linear-accel": "#0072B2",  # blue
-    "linear-lag": "#E69F00",  # orange
-    "quadratic-lag": "#009E73",  # bluish green
-    "linear-lag-states": "#CC79A7",  # reddish purple
-    "relu-net": "#D55E00",  # vermillion
-    "relu-deep": "#56B4E9",  # sky blue
-    "relu-net-ms": "#AA4499",  # purple (relu-net's K-step fine-tune)
-}
-MODEL_MARKERS: dict[str, str] = {
-    "linear-accel": "o",
-    "linear-lag": "s",
-    "quadratic-lag": "^",
-    "linear-lag-states": "D",
-    "relu-net": "v",
-    "relu-deep": "P",
-    "relu-net-ms": "p",
-}
-DISPLAY_NAMES: dict[str, str] = {
-    "linear-accel": "Linear Accel",
-    "linear-lag": "Linear Lag",
-    "quadratic-lag": "Quadratic Lag",
-    "linear-lag-states": "Linear Lag + states",
-    "relu-net": "ReLU Net",
-    "relu-deep": "ReLU Deep",
-    "relu-net-ms": "ReLU Net, K-step tuned",
-}
-MODEL_ORDER: tuple[str, ...] = tuple(MODEL_COLOURS)
+# A model's colour, marker and legend label live on its ModelSpec (helijax.models), so a model looks the
+# same in every figure; the legend order is the registry's.
+MODEL_ORDER: tuple[str, ...] = MODEL_NAMES
 OBSERVED_COLOUR = "#000000"
 # Unknown models get one of these, chosen by a stable hash of the name (Python's hash() is salted per run).
 _FALLBACK_COLOURS = ("#7F7F7F", "#882255", "#44AA99", "#332288", "#999933")
 _FALLBACK_MARKERS = ("X", "*", "h", "<", ">")
 
-# The six regressed components of f~ (Eq. 1): body-frame linear (fv) and angular (fw) accelerations.
-COMPONENTS: tuple[str, ...] = ("fv_x", "fv_y", "fv_z", "fw_x", "fw_y", "fw_z")
 COMPONENT_UNITS: dict[str, str] = {
     "fv_x": "m/s²",
     "fv_y": "m/s²",
@@ -94,22 +68,25 @@ COMPONENT_COLOURS: dict[str, str] = {
 
 
 def model_colour(model: str) -> str:
-    """Colour of a model: the shared mapping, or a stable fallback for unknown names."""
-    if model in MODEL_COLOURS:
-        return MODEL_COLOURS[model]
+    """Colour of a model: its spec's, or a stable fallback for unknown names (and rows that are no model)."""
+    spec = find_model(model)
+    if spec is not None and spec.colour:
+        return spec.colour
     return _FALLBACK_COLOURS[zlib.crc32(model.encode()) % len(_FALLBACK_COLOURS)]
 
 
 def model_marker(model: str) -> str:
-    """Marker of a model: the shared mapping, or a stable fallback for unknown names."""
-    if model in MODEL_MARKERS:
-        return MODEL_MARKERS[model]
+    """Marker of a model: its spec's, or a stable fallback for unknown names."""
+    spec = find_model(model)
+    if spec is not None and spec.marker:
+        return spec.marker
     return _FALLBACK_MARKERS[zlib.crc32(model.encode()) % len(_FALLBACK_MARKERS)]
 
 
 def display_name(model: str) -> str:
-    """Human-readable model name for legends (unknown names are shown as given)."""
-    return DISPLAY_NAMES.get(model, model)
+    """Human-readable model name for legends: its spec's label (unknown names are shown as given)."""
+    spec = find_model(model)
+    return spec.label if spec is not None and spec.label else model
 
 
 def _ordered(models) -> list[str]:
@@ -441,9 +418,9 @@ def fig5_components(metrics: Mapping, path, models=("linear-accel", "relu-net"))
     models = _metric_models(metrics, models)
     maneuvers = _maneuvers(metrics, models)
     groups = maneuvers + ["overall"]
-    present = [c for c in COMPONENTS if any(_lookup(metrics, m, None, c) is not None for m in models)]
+    present = [c for c in F_NAMES if any(_lookup(metrics, m, None, c) is not None for m in models)]
     if not present:
-        raise ValueError(f"metrics: none of the components {COMPONENTS} present for models {models}")
+        raise ValueError(f"metrics: none of the components {F_NAMES} present for models {models}")
     width = 0.8 / len(present)
     fig = _figure(min(16.0, max(9.0, 0.7 * len(groups) + 2.5)), 3.6 * len(models) + 1.0)
     axes = fig.subplots(len(models), 1, squeeze=False, sharex=True, sharey=True)[:, 0]

@@ -4,20 +4,18 @@ from __future__ import annotations
 
 import os
 
-from helijax import evaluation, mpc
+from helijax import evaluation, models, mpc, text
 from helijax.dynamics import F_NAMES
 
-NAMES = {
-    "linear-accel": "Linear Acceleration (Eq. 3)",
-    "linear-lag": "Linear Lag (Eq. 4)",
-    "quadratic-lag": "Quadratic Lag (Eq. 5)",
-    "linear-lag-states": "Linear Lag + past states (ablation)",
-    "relu-net": "ReLU Network (Eq. 6-8)",
-    "relu-deep": "ReLU deep (beyond the paper)",
-    "relu-net-ms": "ReLU Network + K-step fine-tune",
-    "relu-deep-multistep": "ReLU deep + multi-step fine-tune",
-    "mlp": "Generic MLP 2×256 (the row to beat)",
-}
+STUDY_ROWS = {"relu-deep-multistep": "ReLU deep + multi-step fine-tune"}  # report rows that are no registered model
+
+
+def title(model: str) -> str:
+    """A model's name in the report's tables: its spec's ``title`` (:mod:`helijax.models`), else as given."""
+    spec = models.find(model)
+    return spec.title if spec is not None and spec.title else STUDY_ROWS.get(model, model)
+
+
 DIVERGING = 0.05  # a base whose own rollouts leave the envelope this often is flagged
 ORDER = ("linear-accel", "linear-lag", "quadratic-lag", "relu-net")
 PAPER_NUMBERS = {  # Punjani & Abbeel 2015, Section V (the report's side-by-side column)
@@ -33,7 +31,7 @@ PAPER_NUMBERS = {  # Punjani & Abbeel 2015, Section V (the report's side-by-side
 
 
 def _f(v, digits=2):
-    return "–" if v is None else f"{v:.{digits}f}"
+    return text.num(v, digits)
 
 
 def _pct(new, base):
@@ -78,10 +76,10 @@ def scoreboard(metrics: dict) -> list[str]:
         roll = e.get("rollout")
         for h in hs:
             b = (roll or {}).get("horizons", {}).get(h)
-            cells.append("–" if b is None else f"{_f(b['position'])} / {_f(b['v'])} / {_f(b['attitude'], 1)}")
+            cells.append(text.DASH if b is None else f"{_f(b['position'])} / {_f(b['v'])} / {_f(b['attitude'], 1)}")
         if hs:
-            cells.append("–" if roll is None else f"{100 * roll['divergence']['fraction']:.1f} %")
-        out.append(f"| {NAMES.get(m, m)} | " + " | ".join(cells) + " |")
+            cells.append(text.num(None if roll is None else roll["divergence"]["fraction"], 1, " %", 100))
+        out.append(f"| {title(m)} | " + " | ".join(cells) + " |")
     return out
 
 
@@ -101,12 +99,12 @@ def rollout_goal(metrics: dict) -> list[str]:
     best = min(ours, key=ours.get)
     la, mlp = att("linear-accel"), att("mlp")
     yes = lambda b: "yes" if b else "**no**"  # noqa: E731
-    out = [f"- Attitude error {GOAL_HORIZON} s into a free run: the best helijax model, {NAMES.get(best, best)}, "
+    out = [f"- Attitude error {GOAL_HORIZON} s into a free run: the best helijax model, {title(best)}, "
            f"{_f(ours[best], 1)}° against Linear Accel's {_f(la, 1)}° (at most half: {yes(ours[best] <= la / 2)}) and "
            f"the MLP's {_f(mlp, 1)}° (no worse: {yes(ours[best] <= mlp)})."]
     for m in ("relu-net", "relu-net-ms"):
         if m in ours:
-            out.append(f"- {NAMES.get(m, m)}: {_f(ours[m], 1)}° (no worse than the MLP: {yes(ours[m] <= mlp)}).")
+            out.append(f"- {title(m)}: {_f(ours[m], 1)}° (no worse than the MLP: {yes(ours[m] <= mlp)}).")
     return out
 
 
@@ -137,7 +135,7 @@ def component_table(metrics: dict) -> list[str]:
     out = [head, "|---" * (len(F_NAMES) + 4) + "|"]
     for m, e in metrics.items():
         r = e["rms"]
-        out.append(f"| {NAMES.get(m, m)} | " + " | ".join(_f(r[c], 3) for c in F_NAMES)
+        out.append(f"| {title(m)} | " + " | ".join(_f(r[c], 3) for c in F_NAMES)
                    + f" | {_f(r['overall'], 3)} | {_f(imp.get(m, {}).get('overall'), 1)} % "
                    f"| {_f(imp.get(m, {}).get('fv_z'), 1)} % |")
     return out
@@ -168,9 +166,9 @@ def init_ablation(ab: dict, paper: dict) -> list[str]:
     for arm in ab["arms"]:
         a = ab[arm["init"]]
         act = (f"{100 * arm['activity_min']:.1f}–{100 * arm['activity_max']:.1f} %" if "activity_min" in arm
-               else "–")
+               else text.DASH)
         val = _f(arm["val_rms"], 3) if arm.get("val_rms") is not None else f"diverged ({arm.get('diverged', '')})"
-        blown = ", ".join(f"{r:.3g}" for r in arm.get("blown_up_at", [])) or "–"
+        blown = ", ".join(f"{r:.3g}" for r in arm.get("blown_up_at", [])) or text.DASH
         frac = f" ({arm['fraction_of_edge']:.3g})" if "fraction_of_edge" in arm else ""
         out.append(f"| {arm['init']} | {arm['rate']} | {arm['learning_rate']:.3g}{frac} | {blown} | {val} "
                    f"| {_f(arm['val_rms_fv_z'], 3)} | {a['curvature']:.3g} | {_f(a['useless_units_pct'], 1)} % "
@@ -212,7 +210,7 @@ def history_table(hist: dict) -> list[str]:
 
 
 def _share(x) -> str:
-    return "–" if x is None else f"{100 * x:.0f} %"
+    return text.num(x, 0, " %", 100)
 
 
 def improvement_split(metrics: dict, extrapolation: dict | None) -> list[str]:
@@ -230,7 +228,7 @@ def improvement_split(metrics: dict, extrapolation: dict | None) -> list[str]:
     for m, e in metrics.items():
         v, w = group_rms(e, fv), group_rms(e, fw)
         overall = _pct(e["rms"]["overall"], la["rms"]["overall"])
-        out.append(f"| {NAMES.get(m, m)} | {_f(v, 3)} | {_f(_pct(v, group_rms(la, fv)), 1)} % | {_f(w, 3)} | "
+        out.append(f"| {title(m)} | {_f(v, 3)} | {_f(_pct(v, group_rms(la, fv)), 1)} % | {_f(w, 3)} | "
                    f"{_f(_pct(w, group_rms(la, fw)), 1)} % | {_f(overall, 1)} % |")
     if extrapolation and extrapolation.get("rms"):
         w = (sum(x**2 for x in extrapolation["rms"].values()) / 3) ** 0.5
@@ -258,9 +256,9 @@ def rollout_table(metrics: dict) -> list[str]:
         cells = []
         for h in hs:
             b = r["horizons"].get(h)
-            cells += ["–"] * 4 if b is None else [_f(b["v"]), _f(b["w"]), _f(b["attitude"], 1), _f(b["position"])]
+            cells += [text.DASH] * 4 if b is None else [_f(b["v"]), _f(b["w"]), _f(b["attitude"], 1), _f(b["position"])]
         d = r["divergence"]
-        out.append(f"| {NAMES.get(m, m)} | " + " | ".join(cells)
+        out.append(f"| {title(m)} | " + " | ".join(cells)
                    + f" | {d['count']} / {r['num_rollouts']} ({100 * d['fraction']:.1f} %) |")
     return out
 
@@ -274,7 +272,7 @@ def base_lines(metrics: dict, base: dict | None) -> list[str]:
     for m in base["members"]:
         roll = metrics.get(m, {}).get("rollout")
         if roll and roll["divergence"]["fraction"] > DIVERGING:
-            out.append(f"- **Flag:** {NAMES.get(m, m)} is part of the base (it wins one-step on validation) but "
+            out.append(f"- **Flag:** {title(m)} is part of the base (it wins one-step on validation) but "
                        f"{roll['divergence']['count']} of its {roll['num_rollouts']} own rollouts leave the envelope; "
                        "relu-net's rollouts above show whether the net inherits that.")
     return out
@@ -299,7 +297,7 @@ def fine_tune_lines(summary: dict) -> list[str]:
     cfg = ms["config"]
     ks = " → ".join(str(k) for k in (cfg["curriculum"] or [cfg["rollout_steps"]]))
     score = ms["best_val_score"][0] if ms.get("best_val_score") else None
-    return [f"- {NAMES['relu-net-ms']}: the relu-net above, its η heads trained through their own rollouts "
+    return [f"- {title('relu-net-ms')}: the relu-net above, its η heads trained through their own rollouts "
             f"(K_r = {ks} samples, {cfg['steps']} Adam steps of {cfg['batch_size']} rollouts each, learning rate "
             f"{cfg['learning_rate']:g}), {ms['seconds']:.0f} s. Validation score (rollouts and one step, each over "
             f"the one-step start's; the start scores 1): {_f(score, 3)}; saved: {ms['kept']}."]
@@ -406,7 +404,7 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
     if runs:
         lines += ["## Fitted models", "", "Every model of this report is a loadable run (`helijax evaluate`, "
                   "`helijax rollout`, `helijax.load_model`):", ""]
-        lines += [f"- {NAMES.get(m, m)}: `runs/{os.path.basename(p)}`" for m, p in runs.items()]
+        lines += [f"- {title(m)}: `runs/{os.path.basename(p)}`" for m, p in runs.items()]
         lines.append("")
     lines += ["## Per maneuver", "", evaluation.markdown_table(metrics), "## Wall time per stage", "",
               "| stage | seconds |", "|---|---:|"]

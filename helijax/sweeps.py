@@ -18,7 +18,7 @@ import time
 import jax
 import numpy as np
 
-from helijax import configs, evaluation, features, models, outputs, plots, rollout, training
+from helijax import configs, evaluation, features, models, outputs, plots, rollout, text, training
 from helijax.configs import DeepConfig, MultistepConfig, RolloutConfig, StudyConfig
 from helijax.data import cache, pipeline
 from helijax.models import deep, linear, relu
@@ -146,8 +146,13 @@ def ablate_init(prepared, config: StudyConfig, key, progress=False) -> dict:
                      "useless_units_pct": 100.0 * plots.dead_or_saturated_fraction(act)}
         for rate_name, r in (("own", own), ("shared", recipe)):
             retries = config.init_ablation_retries if rate_name == "own" else 0
-            arm = _stable_arm(spec, prepared, r, jax.random.fold_in(key, 40 + 2 * i + (rate_name == "own")), act,
-                              retries, config.init_ablation_backoff, progress)
+            arm_key = jax.random.fold_in(key, 40 + 2 * i + (rate_name == "own"))
+
+            def train(rate_recipe, arm_key=arm_key, act=act):
+                params, _, seconds = fit_relu(prepared, rate_recipe, arm_key, progress)
+                return _arm_summary(spec, params, prepared, act, seconds)
+
+            arm = stable_arm(train, r, retries, config.init_ablation_backoff)
             arm["fraction_of_edge"] = arm["learning_rate"] / edge
             out["arms"].append({"init": init, "rate": rate_name, **arm})
             print(f"  {init} at the {rate_name} rate {arm['learning_rate']:.3g}: val {arm['val_rms']}", flush=True)
@@ -155,14 +160,13 @@ def ablate_init(prepared, config: StudyConfig, key, progress=False) -> dict:
     return out
 
 
-def _stable_arm(spec, prepared, recipe, key, act, retries: int, backoff: float, progress) -> dict:
-    """Train one init-ablation arm; on a blow-up retry at ``backoff`` × the rate, up to ``retries`` times."""
+def stable_arm(train, recipe, retries: int, backoff: float) -> dict:
+    """One init-ablation arm, ``train(recipe) -> its summary``; on a blow-up (:class:`TrainingDiverged`) it is
+    retried at ``backoff`` × the rate, up to ``retries`` times, and a run that never settles is reported."""
     blown = []
     while True:
         try:
-            params, _, seconds = fit_relu(prepared, recipe, key, progress)
-            return {"learning_rate": recipe.learning_rate, "blown_up_at": blown,
-                    **_arm_summary(spec, params, prepared, act, seconds)}
+            return {"learning_rate": recipe.learning_rate, "blown_up_at": blown, **train(recipe)}
         except TrainingDiverged as e:
             blown.append(recipe.learning_rate)
             if len(blown) > retries:
@@ -390,13 +394,14 @@ def relu_choice(report) -> dict:
     ran = [h["step"] for h in report.history if "step" in h]
     return {"hidden_units": report.config.hidden_units, "steps_planned": report.config.steps,
             "steps_run": max(ran) if ran else 0, "lam": plan.get("lam"), "unit_counts": plan.get("unit_counts"),
-            "ridge_overall": plan.get("ridge_overall")}
+            "ridge_overall": plan.get("ridge_overall"), "matmul_dtype": report.config.matmul_dtype,
+            "step_ms": plan.get("step_ms"), "planned_s": plan.get("planned_s"), "setup_s": report.setup_s}
 
 
 def choice_cell(choice: dict | None) -> str:
     """relu-net's choice as a table cell: N, the steps run (of those planned) and the λ range over the heads."""
     if not choice:
-        return "–"
+        return text.DASH
     lam = choice.get("lam")
     lam_text = "" if not lam else (f", λ {min(lam):g}" if min(lam) == max(lam) else f", λ {min(lam):g}–{max(lam):g}")
     ratio = choice.get("val_over_train")
@@ -432,7 +437,7 @@ def generality_table(lines: dict) -> list[str]:
 
 
 def _pct_cell(v) -> str:
-    return "–" if v is None else f"{v:.1f} %"
+    return text.num(v, 1, " %")
 
 
 def generality_rollout_table(lines: dict) -> list[str]:
@@ -450,8 +455,8 @@ def generality_rollout_table(lines: dict) -> list[str]:
             cells = [f"{r['mean_improvement_pct'][m]:.1f} / {_pct_cell(r['mean_improvement_fv_pct'][m])}"]
             for h in hs:
                 b = ro["horizons"].get(h)
-                cells.append("–" if b is None else " / ".join(
-                    "–" if b[k] is None else f"{b[k]:.{d}f}" for k, d in (("position", 2), ("v", 2), ("attitude", 1))))
+                cells.append(text.DASH if b is None else " / ".join(
+                    text.num(b[k], d) for k, d in (("position", 2), ("v", 2), ("attitude", 1))))
             out.append(f"| {label} | {m} | " + " | ".join(cells) + f" | {100 * ro['left']:.1f} % |")
     return out
 

@@ -77,8 +77,8 @@ def test_fine_tune_lowers_the_k_step_loss(setup):
     tuned, report = multistep.fine_tune(params, prep, cfg, jax.random.PRNGKey(3))
     on_train = dict(prep.splits, val=prep.splits["train"])
     scorer = multistep.Trainer(cfg, params, dataclasses.replace(prep, splits=on_train))
-    before = scorer.validate(deep.trainable(params, "block"))[0]
-    after = scorer.validate(deep.trainable(tuned, "block"))[0]
+    before = scorer.val_score(deep.trainable(params, "block"))[0]
+    after = scorer.val_score(deep.trainable(tuned, "block"))[0]
     assert [h["step"] for h in report.history if "train_loss" in h] == [60, 120] and np.isfinite(after)
     assert after < 0.9 * before, (before, after)
     np.testing.assert_array_equal(np.asarray(tuned["base"].coef), np.asarray(params["base"].coef))  # block mode

@@ -9,7 +9,8 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from helijax import plots
+from helijax import models, plots, report
+from helijax.dynamics import F_NAMES
 
 MANEUVERS = ("forward_sideways_flight", "orientation_sweeps_with_motion", "chaos")
 
@@ -22,10 +23,10 @@ def _metrics(models=("linear-accel", "relu-net"), drop=None):
         for i, man in enumerate(MANEUVERS):
             if drop == (model, man):
                 continue
-            row = {c: 1.0 + i + 0.1 * j - 0.5 * k for j, c in enumerate(plots.COMPONENTS)}
-            row["overall"] = float(np.sqrt(np.mean([row[c] ** 2 for c in plots.COMPONENTS])))
+            row = {c: 1.0 + i + 0.1 * j - 0.5 * k for j, c in enumerate(F_NAMES)}
+            row["overall"] = float(np.sqrt(np.mean([row[c] ** 2 for c in F_NAMES])))
             per[man] = row
-        rms = {c: 2.0 - 0.5 * k + 0.1 * j for j, c in enumerate(plots.COMPONENTS)}
+        rms = {c: 2.0 - 0.5 * k + 0.1 * j for j, c in enumerate(F_NAMES)}
         rms["overall"] = 2.2 - 0.5 * k
         out[model] = {"split": "test", "rms": rms, "nrmse": {}, "per_maneuver": per, "n_examples": 100}
     return out
@@ -224,8 +225,12 @@ def test_time_to_accuracy_draws_every_curve_and_the_mlp_line(tmp_path, captured)
 
 def test_colours_are_distinct_and_fallback_is_stable():
     known = [plots.model_colour(m) for m in plots.MODEL_ORDER]
-    assert len(set(known)) == len(known)
-    assert set(plots.DISPLAY_NAMES) == set(plots.MODEL_COLOURS) == set(plots.MODEL_MARKERS)
+    assert len(set(known)) == len(known) == len(models.MODEL_NAMES)
+    assert len({plots.model_marker(m) for m in models.MODEL_NAMES}) == len(models.MODEL_NAMES)
+    for m in models.MODEL_NAMES:  # every registered model brings its whole look
+        spec = models.get(m)
+        assert spec.title and spec.label and spec.colour and spec.marker, m
+        assert plots.display_name(m) == spec.label and report.title(m) == spec.title
     fallback = plots.model_colour("some-future-model")
     assert fallback == plots.model_colour("some-future-model") and fallback not in known
     assert plots.display_name("some-future-model") == "some-future-model"

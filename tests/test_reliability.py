@@ -260,7 +260,7 @@ class _WorseningTrainer:
         params = state.params + jnp.asarray([0.05, -1.0]) * length
         return state.replace(step=state.step + length, params=params), {"loss": jnp.ones((length, 2))}
 
-    def validate(self, params):
+    def val_score(self, params):
         return np.abs(np.asarray(params) - np.asarray([-1.0, -35.0]))
 
     def summary(self, metrics):

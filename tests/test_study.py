@@ -50,7 +50,7 @@ def test_reproduce_writes_report_metrics_and_figures(run_dir):
     assert "## Wall time per stage" in report and "multi-step rollouts" in report
     # the headline's side-by-side table: every model, one step (all six and f_v alone) and free run
     assert "vs Linear Accel, f_v | @0.5 s: pos [m] / v [m/s] / att [°] | @1 s: pos" in report
-    assert all(f"| {study.report.NAMES[m]} |" in report for m in expected)
+    assert all(f"| {study.report.title(m)} |" in report for m in expected)
     mean = metrics["relu-net"]["mean_improvement_pct"]
     assert mean["all_six"] == pytest.approx(np.mean([metrics["relu-net"]["improvement_pct"][c] for c in
                                                      ("fv_x", "fv_y", "fv_z", "fw_x", "fw_y", "fw_z")]))
@@ -123,26 +123,22 @@ def test_generality_table_on_tiny(tmp_path, toy_dir):
     assert os.path.isfile(os.path.join(tmp_path, "generality-tiny-seed0", "generality.md"))
 
 
-def test_init_ablation_arm_backs_off_until_stable(monkeypatch):
+def test_init_ablation_arm_backs_off_until_stable():
     """An own-rate arm that blows up is retried at backoff × its rate; one that never settles is reported."""
     tried = []
 
-    def fake_fit(prepared, recipe, key, progress):
+    def train(recipe):  # blows up above 2e-3
         tried.append(recipe.learning_rate)
         if recipe.learning_rate > 2e-3:
             raise sweeps.TrainingDiverged("relu-net: training blew up: ...", None)
-        return "params", None, 1.0
+        return {"val_rms": 0.5, "val_rms_fv_z": 0.7, "seconds": 1.0}
 
-    monkeypatch.setattr(sweeps, "fit_relu", fake_fit)
-    monkeypatch.setattr(sweeps, "_arm_summary", lambda *a, **k: {"val_rms": 0.5, "val_rms_fv_z": 0.7})
     recipe = configs.paper_recipe(hidden_units=4)
-    arm = sweeps._stable_arm(None, None, dataclasses.replace(recipe, learning_rate=0.1), None, None,
-                             retries=3, backoff=0.1, progress=False)
+    arm = sweeps.stable_arm(train, dataclasses.replace(recipe, learning_rate=0.1), retries=3, backoff=0.1)
     assert np.allclose(tried, [0.1, 0.01, 0.001]) and arm["val_rms"] == 0.5
     assert np.allclose(arm["blown_up_at"], [0.1, 0.01]) and np.isclose(arm["learning_rate"], 1e-3)
     tried.clear()
-    arm = sweeps._stable_arm(None, None, dataclasses.replace(recipe, learning_rate=10.0), None, None,
-                             retries=1, backoff=0.1, progress=False)
+    arm = sweeps.stable_arm(train, dataclasses.replace(recipe, learning_rate=10.0), retries=1, backoff=0.1)
     assert np.allclose(tried, [10.0, 1.0]) and arm["val_rms"] is None and "blew up" in arm["diverged"]
 
 

@@ -24,12 +24,12 @@ import numpy as np
 
 from helijax import configs, evaluation, fitted, rollout, runs, training
 from helijax.data import cache, load_dataset, pipeline
+from helijax.dynamics import F_NAMES
 from helijax.fitted import Model
 from helijax.models import one_step_rms, relu
 
 TOLERANCE = 0.01  # relative change allowed on every reported figure (issue 21 §3)
 FIT_STEPS = 2000  # fast-recipe steps of the fallback fit (every head below the paper schedule's best by then)
-COMPONENTS = ("fv_x", "fv_y", "fv_z", "fw_x", "fw_y", "fw_z")
 ROLLOUT_ERRORS = ("position", "v", "attitude")
 
 
@@ -85,9 +85,9 @@ def run(quick: bool, relu_run: str | None = None) -> dict:
         a = one_step_rms(model.predict_window, model.params, split)
         b = one_step_rms(cmodel.predict_window, cmodel.params, split)
         rel = [_rel(y, x) for x, y in zip(a, b, strict=True)]
-        out[f"one_step_rms_{split_name}"] = {"uncompressed": dict(zip(COMPONENTS, map(float, a), strict=True)),
-                                             "compressed": dict(zip(COMPONENTS, map(float, b), strict=True)),
-                                             "relative_change": dict(zip(COMPONENTS, rel, strict=True))}
+        out[f"one_step_rms_{split_name}"] = {"uncompressed": dict(zip(F_NAMES, map(float, a), strict=True)),
+                                             "compressed": dict(zip(F_NAMES, map(float, b), strict=True)),
+                                             "relative_change": dict(zip(F_NAMES, rel, strict=True))}
         ra, rb = (_rollout_2s(m, split, prepared.maneuver_names) for m in (model, cmodel))
         rrel = {k: _rel(rb[k], ra[k]) for k in ROLLOUT_ERRORS}
         out[f"rollout_2s_{split_name}"] = {"uncompressed": ra, "compressed": rb, "relative_change": rrel}

@@ -2,7 +2,7 @@
 
 A simulated data set is a pure function of its preset, airframe, vehicle, pilot
 and sensor parameters and its seed, so its directory name carries a hash of all
-of them (:func:`helijax.sim.generate.data_hash`, the ``config_hash`` the
+of them (:func:`helijax.sim.generate.preset_hash`, the ``config_hash`` the
 simulator writes into the dataset's metadata): a change to the simulator gives a
 new directory, never a stale one. ``make simulate`` writes exactly the directory
 ``make reproduce`` reads.
@@ -20,7 +20,7 @@ import os
 from helijax import outputs, sim
 from helijax.data import stanford, stanford_writer
 from helijax.data.dataset import Parts, load_dataset, save_dataset
-from helijax.sim.generate import data_hash
+from helijax.sim.generate import preset_hash
 
 DEFAULT_ROOT = "data"  # cache directory, relative to where helijax runs
 DEFAULT_VEHICLE = "n9"  # the Stanford logs' airframe
@@ -30,7 +30,7 @@ def sim_dir(preset_name: str, seed: int, root: str = DEFAULT_ROOT, vehicle: str 
     """Where the simulator's ``preset_name`` with ``seed`` lives: ``ROOT/sim-<preset>[-<vehicle>]-seed<S>-<hash>``."""
     preset = sim.get_preset(preset_name)
     tag = preset.name if vehicle == DEFAULT_VEHICLE else f"{preset.name}-{vehicle}"
-    return os.path.join(root, f"sim-{tag}-seed{seed}-{data_hash(preset, vehicle)[:10]}")
+    return os.path.join(root, f"sim-{tag}-seed{seed}-{preset_hash(preset, vehicle)[:10]}")
 
 
 ROUTES = ("parts", "stanford")  # the simulator's own parts; those parts through the Stanford logs and importer

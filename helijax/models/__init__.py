@@ -55,7 +55,9 @@ class ModelSpec:
 
     ``config_class`` is the configuration its fit takes (:mod:`helijax.configs`).
     ``num_lags(params)`` is the K its windows need (window length K + 1), and
-    ``num_controls(params)`` the control channels it was fitted on.
+    ``num_controls(params)`` the control channels it was fitted on. ``title``
+    names it in report tables, ``label`` in figure legends; ``colour`` and
+    ``marker`` draw it in every figure (None: a stable fallback, see :mod:`helijax.plots`).
     """
 
     name: str
@@ -66,6 +68,15 @@ class ModelSpec:
     num_lags: Callable  # params -> K
     num_controls: Callable  # params -> C
     config_class: type
+    title: str = ""  # report tables (default: the name)
+    label: str = ""  # figure legends (default: the name)
+    colour: str | None = None
+    marker: str | None = None
+
+
+def find(name: str) -> ModelSpec | None:
+    """The registered :class:`ModelSpec` called ``name``, or None (figures and tables also show other rows)."""
+    return get(name) if name in _ENTRIES else None
 
 
 def get(name: str) -> ModelSpec:
@@ -116,11 +127,13 @@ def pad_chunk(index_Cx2: np.ndarray, chunk: int) -> tuple[np.ndarray, int]:
     return np.concatenate([index_Cx2, pad]), m
 
 
-def residual_spec(name: str, description: str, predict_window, to_arrays, from_arrays, config_class) -> ModelSpec:
-    """The spec of a model built on a closed-form base (``params["base"]``), which sets its K and C."""
+def residual_spec(name: str, description: str, predict_window, to_arrays, from_arrays, config_class,
+                  **look) -> ModelSpec:
+    """The spec of a model built on a closed-form base (``params["base"]``), which sets its K and C; ``look``:
+    its ``title``, ``label``, ``colour`` and ``marker``."""
     return ModelSpec(name=name, description=description, predict_window=predict_window, to_arrays=to_arrays,
                      from_arrays=from_arrays, num_lags=lambda params: params["base"].num_lags,
-                     num_controls=lambda params: params["base"].num_controls, config_class=config_class)
+                     num_controls=lambda params: params["base"].num_controls, config_class=config_class, **look)
 
 
 def check_window_width(base, width: int, model: str) -> None:

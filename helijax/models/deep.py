@@ -155,4 +155,5 @@ def from_arrays(arrays: dict, description: dict):
 
 
 RELU_DEEP = residual_spec("relu-deep", "Deep ReLU residual on Quadratic Lag: L layers of N units on the "
-                          "standardised window", predict_window, to_arrays, from_arrays, DeepConfig)
+                          "standardised window", predict_window, to_arrays, from_arrays, DeepConfig,
+                          title="ReLU deep (beyond the paper)", label="ReLU Deep", colour="#56B4E9", marker="P")

@@ -385,7 +385,7 @@ def _hashable(value):
 # ---------------------------------------------------------------- registry entries
 
 
-def _spec(model: str, description: str) -> ModelSpec:
+def _spec(model: str, description: str, **look) -> ModelSpec:
     return ModelSpec(
         name=model,
         description=description,
@@ -395,10 +395,17 @@ def _spec(model: str, description: str) -> ModelSpec:
         num_lags=lambda params: params.num_lags,
         num_controls=lambda params: params.num_controls,
         config_class=LinearConfig,
+        **look,
     )
 
 
-LINEAR_ACCEL = _spec("linear-accel", "Linear Acceleration, Eq. 3: f = P x_t + Q y_t")
-LINEAR_LAG = _spec("linear-lag", "Linear Lag, Eq. 4: f = P x_t + sum_i Q_i y_{t-i}")
-QUADRATIC_LAG = _spec("quadratic-lag", "Quadratic Lag, Eq. 5: f = P beta(x_t) + sum_i Q_i beta(y_{t-i})")
-LINEAR_LAG_STATES = _spec("linear-lag-states", "Extended Linear Lag (V-E): Eq. 4 plus past states [v w]")
+# colours: Okabe-Ito (colour-blind safe); Linear Accel blue as in the paper's Fig. 5
+LINEAR_ACCEL = _spec("linear-accel", "Linear Acceleration, Eq. 3: f = P x_t + Q y_t",
+                     title="Linear Acceleration (Eq. 3)", label="Linear Accel", colour="#0072B2", marker="o")
+LINEAR_LAG = _spec("linear-lag", "Linear Lag, Eq. 4: f = P x_t + sum_i Q_i y_{t-i}",
+                   title="Linear Lag (Eq. 4)", label="Linear Lag", colour="#E69F00", marker="s")
+QUADRATIC_LAG = _spec("quadratic-lag", "Quadratic Lag, Eq. 5: f = P beta(x_t) + sum_i Q_i beta(y_{t-i})",
+                      title="Quadratic Lag (Eq. 5)", label="Quadratic Lag", colour="#009E73", marker="^")
+LINEAR_LAG_STATES = _spec("linear-lag-states", "Extended Linear Lag (V-E): Eq. 4 plus past states [v w]",
+                          title="Linear Lag + past states (ablation)", label="Linear Lag + states",
+                          colour="#CC79A7", marker="D")

@@ -112,4 +112,5 @@ def from_arrays(arrays: dict, description: dict) -> MLPParams:
 MLP = ModelSpec(name="mlp", description="Generic multi-output ReLU MLP on the standardised window (the row to beat)",
                 predict_window=predict_window, to_arrays=to_arrays, from_arrays=from_arrays,
                 num_lags=lambda params: params.num_lags, num_controls=lambda params: params.num_controls,
-                config_class=MLPConfig)
+                config_class=MLPConfig, title="Generic MLP 2×256 (the row to beat)", label="MLP",
+                colour="#444444", marker="d")

@@ -236,4 +236,5 @@ def from_arrays(arrays: dict, description: dict):
 
 
 RELU_NET = residual_spec("relu-net", "ReLU Network Model, Eq. 6-8: Quadratic Lag (frozen) + six one-hidden-layer "
-                         "ReLU heads", predict_window, to_arrays, from_arrays, ReluRecipe)
+                         "ReLU heads", predict_window, to_arrays, from_arrays, ReluRecipe,
+                         title="ReLU Network (Eq. 6-8)", label="ReLU Net", colour="#D55E00", marker="v")

@@ -13,6 +13,7 @@ from helijax.configs import ReluMultistepRecipe
 from helijax.models import relu
 
 RELU_NET_MS = dataclasses.replace(
-    relu.RELU_NET, name="relu-net-ms", config_class=ReluMultistepRecipe,
+    relu.RELU_NET, name="relu-net-ms", config_class=ReluMultistepRecipe, title="ReLU Network + K-step fine-tune",
+    label="ReLU Net, K-step tuned", colour="#AA4499", marker="p",
     description="ReLU Network Model (Eq. 6-8), its six η heads K-step fine-tuned through their own rollouts "
                 "(base frozen)")

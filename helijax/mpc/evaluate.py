@@ -38,7 +38,7 @@ import numpy as np
 import scipy.stats
 from tqdm.auto import tqdm
 
-from helijax import outputs
+from helijax import outputs, text
 from helijax.configs import MpcConfig
 from helijax.errors import HelijaxError
 from helijax.fitted import Model
@@ -286,7 +286,7 @@ def ranking(block: dict) -> dict:
 
 def _ci(v, digits: int = 2) -> str:
     if v is None:
-        return "–"
+        return text.DASH
     m, lo, hi = v
     return f"{m:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
@@ -303,7 +303,7 @@ def mpc_table(block: dict) -> list[str]:
             s = r["tasks"][t]
             cells += [_ci(s["cost"]), _ci(s["position_rms_m"]), _ci(s["attitude_rms_deg"], 1),
                       f"{s['left_envelope']} / {s['flights']}"]
-        ms = "–" if r.get("solve_ms") is None else f"{r['solve_ms']:.1f}"
+        ms = text.num(r.get("solve_ms"), 1)
         out.append(f"| {row} | " + " | ".join(cells) + f" | {_ci(r['all'])} | {ms} | {r['wall_s']:.0f} |")
     return out
 

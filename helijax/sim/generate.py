@@ -249,7 +249,7 @@ def run_config(preset, vehicle: str | Airframe = "n9", vehicle_params: VehiclePa
     return preset, airframe, vp, pilot.for_airframe(pp, airframe.time_scale, airframe.accel_scale), sp
 
 
-def data_hash(preset, vehicle: str | Airframe = "n9") -> str:
+def preset_hash(preset, vehicle: str | Airframe = "n9") -> str:
     """The ``config_hash`` that :func:`simulate` writes into ``meta`` for a preset and airframe (the cache key)."""
     return config_hash(*run_config(preset, vehicle))
 

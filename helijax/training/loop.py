@@ -8,7 +8,7 @@ three functions; everything else is here:
   The minibatches of a step depend only on the run key, the step number and the
   schedule, so a run resumed from a checkpoint replays exactly the steps an
   uninterrupted run takes and ends bit-identical on the CPU.
-* ``validate(params) -> [G]`` scores trainable params on the validation split
+* ``val_score(params) -> [G]`` scores trainable params on the validation split
   (lower is better; G groups, e.g. the six heads, each its own sub-problem).
 * ``summary(metrics) -> dict`` the train-side numbers of a history entry.
 
@@ -165,7 +165,7 @@ def train(trainer, state: TrainState, run_key, *, checkpoints=None, progress: bo
         state, best = _unpack(tree)
         state = trainer.place(state) if hasattr(trainer, "place") else state
     elif has_val:
-        score = trainer.validate(state.params)
+        score = trainer.val_score(state.params)
         if sch.select_best:
             best.update(state.params, score, int(state.step), sch.groups)
         history.append({"step": int(state.step), "val": score.tolist(), "elapsed_s": 0.0})
@@ -186,7 +186,7 @@ def train(trainer, state: TrainState, run_key, *, checkpoints=None, progress: bo
             watch.loss(entry["loss"], step, state)
             late = sch.deadline_s is not None and entry["elapsed_s"] >= sch.deadline_s and step < sch.steps
             if has_val and (step % sch.eval_every == 0 or step == sch.steps or late):
-                score = trainer.validate(state.params)
+                score = trainer.val_score(state.params)
                 entry["val"] = score.tolist()
                 watch.validation(score, step, state)
                 if sch.select_best:

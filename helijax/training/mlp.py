@@ -55,7 +55,7 @@ class Trainer(OneStepTrainer):
     def advance(self, state, run_key, length):
         return scan_steps(state, self.data, run_key, self.config, length)
 
-    def validate(self, net) -> np.ndarray:
+    def val_score(self, net) -> np.ndarray:
         rms = one_step_rms(mlp.predict_window, self.fixed.replace(net=net), self.val)
         return np.array([float(np.sqrt(np.mean(rms**2)))])
 

@@ -157,7 +157,7 @@ class Trainer:
         key = chunk_key(run_key, int(state.step) // self.config.chunk_steps)
         return scan_steps(state, self.data, key, self.config, self.num_lags, length)
 
-    def validate(self, train_params) -> np.ndarray:
+    def val_score(self, train_params) -> np.ndarray:
         params = deep.merge(self.fixed, train_params)
         loss = _eval_loss(params, self.val_data, self.val_starts, self.data["dt"], self.data["x_std"], self.config,
                           self.num_lags)
@@ -433,7 +433,7 @@ class ReluTrainer:
         key = chunk_key(run_key, int(state.step) // self.config.chunk_steps)
         return relu_scan_steps(state, self.data, key, self.config, self.num_lags, length)
 
-    def validate(self, tp) -> np.ndarray:
+    def val_score(self, tp) -> np.ndarray:
         return np.array([self.validation.score(tp)])
 
     def summary(self, metrics) -> dict:

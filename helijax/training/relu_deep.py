@@ -99,7 +99,7 @@ class Trainer(OneStepTrainer):
         state, metrics = scan_steps(state, self.data, key, self.config, length, self.num_lags)
         return state, metrics
 
-    def validate(self, train_params) -> np.ndarray:
+    def val_score(self, train_params) -> np.ndarray:
         rms = one_step_rms(deep.predict_window, deep.merge(self.fixed, train_params), self.val)
         return np.array([float(np.sqrt(np.mean(rms**2)))])
 

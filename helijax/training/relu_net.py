@@ -331,7 +331,7 @@ class Trainer:
             return state
         return parallel.replicate(self.mesh, state)
 
-    def validate(self, heads) -> np.ndarray:
+    def val_score(self, heads) -> np.ndarray:
         return np.asarray(residual_rms(heads, self.val, matmul_dtype=self.recipe.matmul_dtype))
 
     def summary(self, metrics) -> dict:
