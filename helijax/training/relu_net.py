@@ -368,7 +368,7 @@ def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, m
     if mesh is not None:
         parallel.check_batch(mesh, recipe.batch_size)
         data = parallel.replicate(mesh, data)
-    l2_H, deadline_s = None, None
+    l2_H, deadline_s, plan = None, None, None
     if recipe.budget_s is not None:
         plan = plan_budget(heads, data, val_train, val, recipe, jax.random.fold_in(key_init, 2), key_run, started,
                            checkpoints, mesh)
@@ -379,11 +379,11 @@ def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, m
     state = init_state(heads, recipe)
     if mesh is not None:
         state = parallel.replicate(mesh, state)
-    if not (choice and "budget" in choice):  # a plan's timed trials have run this very step already
+    if plan is None:  # a plan's timed trials have run this very step already
         recipe = runnable_recipe(recipe, state, data, key_run, mesh)
     setup_s = time.perf_counter() - started
-    if choice is not None and "budget" in choice:  # what is left of the plan's training time, from now
-        deadline_s = max(0.0, choice["budget"]["planned_s"] - (setup_s - choice["budget"]["planned_at_s"]))
+    if plan is not None:  # what is left of the plan's training time, from now
+        deadline_s = max(0.0, plan["record"]["planned_s"] - (setup_s - plan["record"]["planned_at_s"]))
     result = train(Trainer(recipe, data, val_train, mesh, l2_H, deadline_s), state, key_run,
                    checkpoints=checkpoints, progress=progress, on_chunk=on_chunk)
     heads = relu.fold_standardisation(result.best_params, data.mean_D, data.inv_std_D, data.target_std_H)
@@ -515,8 +515,7 @@ def _warm_step_s(state, data, recipe: ReluRecipe, run_key, mesh=None) -> float:
     length = relu_budget.TIMED_STEPS
     draw = draw_batches.lower(data, run_key, state.step, batch_size=recipe.batch_size, length=length,
                               dtype=recipe.matmul_dtype).compile()
-    batches = draw(data, run_key, state.step)
-    scan = scan_steps.lower(state, batches, recipe=recipe, mesh=mesh).compile()
+    scan = scan_steps.lower(state, draw.out_info, recipe=recipe, mesh=mesh).compile()
     t0 = time.perf_counter()
     jax.block_until_ready(scan(state, draw(data, run_key, state.step)))
     return (time.perf_counter() - t0) / length
