@@ -120,8 +120,9 @@ class ReluRecipe:
     max_to_keep: int = 2  # checkpoints kept on disk
     exemplar_pool: int = 65_536  # training windows gathered to draw exemplars from
     # Operand type of the two big matmuls of a step (fp32 accumulation either way):
-    # "bfloat16" (1.5-1.9x faster on the AVX-512-bf16 CI CPU) | "float32". A backend that
-    # cannot run bf16 matmuls falls back to float32 with a warning.
+    # "bfloat16" (1.5-1.9x faster on a CPU with bf16 matmul units, 1.2-1.6x slower on an AVX2-only one)
+    # | "float32". Always this setting, never a timing; a backend that cannot run bf16 matmuls at all
+    # falls back to float32 with a warning.
     matmul_dtype: str = "float32"
     # The frozen base of Eq. 6: "quadratic-lag" (the paper's P, Q) | "auto": per component, the
     # closed-form model of BASE_CANDIDATES with the lowest validation RMS (beyond the paper).
@@ -136,15 +137,30 @@ class ReluRecipe:
     ridge_lambdas: tuple[float, ...] = (1e-3, 1e-2, 1e-1)  # relative ridge λ grid (see relu_ridge)
     val_rows: int = 0  # validation windows scored during training (a fixed subsample; 0: the whole split)
     patience: int = 0  # early stopping: stop after this many validations without a new best (0: never)
-    # Wall-clock budget of the whole fit in seconds (None: run `steps`): N, the ridge λ and the
-    # number of steps are chosen on validation within it (helijax.training.relu_budget).
+    # Work budget of training, in example-unit gradients per head: steps × batch_size × N (None: no
+    # plan, run `steps` at `hidden_units`). N, the ridge λ and the steps are chosen within it from the
+    # data and this recipe alone (helijax.training.relu_budget): the same plan on every machine.
+    work_budget: float | None = None
+    # Opt-in wall-clock budget of the whole fit in seconds (None: none). Set, it replaces the work
+    # budget: the plan then depends on the machine and its load, and is recorded so that a resume or
+    # ``fit --plan RUN/model.json`` replays it exactly.
     budget_s: float | None = None
-    # Budget runs take at most this many passes over the training windows (None: no cap): the schedule's
+    # Planned runs take at most this many passes over the training windows (None: no cap): the schedule's
     # length follows the data (fast: 15, which the paper's data size reaches at its 5 000 steps of 400).
     max_epochs: float | None = None
-    # The budget steps N down its grid while fewer than this fraction of ``steps`` would fit (at the
+    # The plan steps N down its grid while fewer than this fraction of ``steps`` would fit (at the
     # paper's data size N = 1000 with all its steps validates as well as N = 2500 and costs 0.4 of a step).
     budget_min_fraction: float = 0.9
+    # A run that blows up (non-finite, or validation past the loop's blow-up ratio) is rewound to its last
+    # good state and continued at ``backoff`` × its learning rate, at most ``retries`` times (recorded in
+    # the history); 0: a blow-up ends the fit with an error (the paper recipe: Section V-B has no such rule).
+    backoff: float = 0.25
+    retries: int = 0
+
+    @property
+    def planned(self) -> bool:
+        """Whether N and the steps are planned (a work or a wall-clock budget) rather than given."""
+        return self.budget_s is not None or self.work_budget is not None
 
     def validate(self) -> "ReluRecipe":
         """Raise :class:`HelijaxError` on values a user could mistype."""
@@ -162,6 +178,11 @@ class ReluRecipe:
             raise HelijaxError(f"ridge λ grid must be finite numbers ≥ 0 (got {self.ridge_lambdas})")
         if self.budget_s is not None:
             _positive_finite("budget (seconds)", self.budget_s)
+        if self.work_budget is not None:
+            _positive_finite("work budget (example-unit gradients)", self.work_budget)
+        if not 0.0 < self.backoff < 1.0:
+            raise HelijaxError(f"backoff must lie in (0, 1) (got {self.backoff})")
+        _nonnegative_ints(self, ("retries",))
         if self.max_epochs is not None:
             _positive_finite("max epochs", self.max_epochs)
         if not 0.0 <= self.budget_min_fraction <= 1.0:
@@ -185,9 +206,11 @@ class ReluRecipe:
                                decay_step=self.decay_step, warmup_steps=self.warmup_steps, momentum=momentum)
 
 
-# Seconds of the fast recipe's whole fit on the 2-core CPU: at the paper's data size N = 1000 (or 500) gets
-# nearly all its 5 000 steps (make bench's time_to_accuracy; the README's speed section).
-FAST_BUDGET_S = 75.0
+# The fast recipe's work budget, in example-unit gradients per head (steps × batch × N): N = 500 for all of its
+# 5 000 steps of 400, the best plan the wall-clock budget found on the paper's data (README's speed section).
+# About 2 min of training on the 2-core AVX2 CPU in fp32; a data set small enough for the max_epochs cap
+# affords more units.
+FAST_WORK_BUDGET = 5_000 * 400 * 500
 
 
 def paper_recipe(**overrides) -> ReluRecipe:
@@ -211,13 +234,15 @@ def paper_recipe(**overrides) -> ReluRecipe:
 def fast_recipe(**overrides) -> ReluRecipe:
     """Ours: standardised inputs and targets, unit-gain exemplars, Adam with warm-up + cosine, minibatches of 400 at
     twice fast's old rate (5 000 steps: the samples of the paper's 20 000 × 100 in a quarter of the steps, 1.9x
-    the work per step), planned within a wall-clock budget (N, output weight decay and steps chosen on
-    validation; see relu_budget), from a closed-form ridge output layer, validated on a fixed subsample with
-    early stopping."""
+    the work per step), planned within a work budget (N, output weight decay and steps chosen on validation
+    from the data alone; see relu_budget), from a closed-form ridge output layer, validated on a fixed
+    subsample with early stopping. fp32 matmuls: the same arithmetic on every CPU (``--matmul-dtype
+    bfloat16`` is faster where the CPU has bf16 units)."""
     base = ReluRecipe(name="fast", steps=5_000, batch_size=400, optimizer="adam", learning_rate=2e-3,
                       schedule="cosine", warmup_steps=500, standardise=True, unit_gain=True, eval_every=500,
-                      chunk=100, checkpoint_every=1_000, matmul_dtype="bfloat16", base="auto", output_init="ridge",
-                      ridge_rows=8192, val_rows=8192, patience=5, budget_s=FAST_BUDGET_S, max_epochs=15.0)
+                      chunk=100, checkpoint_every=1_000, matmul_dtype="float32", base="auto", output_init="ridge",
+                      ridge_rows=8192, val_rows=8192, patience=5, work_budget=FAST_WORK_BUDGET, max_epochs=15.0,
+                      retries=3)
     return dataclasses.replace(base, **overrides)
 
 
@@ -225,7 +250,7 @@ def tiny_recipe(**overrides) -> ReluRecipe:
     """A CI-sized run: N = 32, 300 steps, fp32 matmuls (exact golden values), everything else like ``fast``."""
     base = fast_recipe(name="tiny", hidden_units=32, steps=300, batch_size=32, warmup_steps=20, chunk=50,
                        eval_every=100, checkpoint_every=100, exemplar_pool=4096, matmul_dtype="float32",
-                       budget_s=None, val_rows=0, patience=0, output_init="zero", learning_rate=1e-3)
+                       work_budget=None, val_rows=0, patience=0, output_init="zero", learning_rate=1e-3)
     return dataclasses.replace(base, **overrides)
 
 
@@ -241,7 +266,7 @@ def with_steps(recipe: ReluRecipe, steps: int | None) -> ReluRecipe:
     """``recipe`` shortened to ``steps``, keeping the schedule's shape and whole chunks."""
     if steps is None or steps == recipe.steps:
         return recipe
-    recipe = dataclasses.replace(recipe, budget_s=None)  # a step count given is run, not planned
+    recipe = dataclasses.replace(recipe, budget_s=None, work_budget=None)  # a step count given is run, not planned
     chunk = min(recipe.chunk, steps)
     steps = max(chunk, steps // chunk * chunk)
     every = max(chunk, (steps // 4) // chunk * chunk)  # validate (and checkpoint) four times a run
@@ -468,7 +493,7 @@ class GeneralitySweep:
     lines: tuple[tuple[str, str, float], ...] = (("n9, all training parts", "n9", 1.0),
                                                  ("n9, 25 % of them", "n9", 0.25), ("n9, 6 % of them", "n9", 0.06),
                                                  ("R-MAX class", "rmax", 1.0), ("450 electric", "450", 1.0))
-    relu_budget_s: float | None = None  # the fast recipe's budget per line (None: the recipe's own)
+    relu_budget_s: float | None = None  # an opt-in wall-clock budget of relu-net per line, s (None: the work plan)
     deep_steps: int = 3000  # relu-deep steps per line
 
 

@@ -309,12 +309,11 @@ def _budget_words(choice) -> str:
     if not plan:
         return ""
     lam = sorted(set(plan["lam"]))
-    words = (f", chosen within its budget on validation from the affordable N {list(plan['ridge_counts'])}, "
+    budget = "wall-clock budget" if plan.get("budget") == "time" else "work budget"
+    words = (f", chosen within its {budget} on validation from the affordable N {list(plan['ridge_counts'])}, "
              f"ridge λ {', '.join(f'{v:g}' for v in lam)}")
-    ms = plan.get("dtype_step_ms") or {}
-    if len(ms) > 1:
-        words += (f"; {plan['matmul_dtype']} matmuls, the faster here ("
-                  + ", ".join(f"{d} {v:.1f} ms" for d, v in sorted(ms.items())) + " a step)")
+    if plan.get("matmul_dtype"):
+        words += f"; {plan['matmul_dtype']} matmuls (the recipe's setting)"
     return words
 
 

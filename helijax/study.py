@@ -263,9 +263,12 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
 
 def relu_stage_label(recipe) -> str:
     """The relu-net stage's recipe in words: its N, or the budget that chooses N."""
-    if recipe.budget_s is None:
-        return f"N = {recipe.hidden_units}, {recipe.name}"
-    return f"{recipe.name}: N ≤ {recipe.hidden_units} and steps chosen within {recipe.budget_s:g} s"
+    if recipe.budget_s is not None:
+        return f"{recipe.name}: N ≤ {recipe.hidden_units} and steps chosen within {recipe.budget_s:g} s of wall clock"
+    if recipe.work_budget is not None:
+        return (f"{recipe.name}: N ≤ {recipe.hidden_units} and steps chosen within {recipe.work_budget:.3g} "
+                "example-unit gradients")
+    return f"N = {recipe.hidden_units}, {recipe.name}"
 
 
 def fit_baselines(prepared, config: StudyConfig, res: Results) -> None:

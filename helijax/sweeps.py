@@ -63,8 +63,8 @@ def sweep_hidden_units(prepared, config: StudyConfig, recipe_name, grid, steps, 
     spec = models.get("relu-net")
     rows = []
     for i, n in enumerate(grid):
-        # N is the swept variable: the budget (which would choose it) is off
-        recipe = config.recipe(recipe_name, hidden_units=int(n), steps=steps, budget_s=None)
+        # N is the swept variable: the plan (which would choose it) is off
+        recipe = config.recipe(recipe_name, hidden_units=int(n), steps=steps, budget_s=None, work_budget=None)
         params, _, seconds = fit_relu(prepared, recipe, jax.random.fold_in(key, i), progress)
         train, val = rms(spec, params, prepared, "train"), rms(spec, params, prepared, "val")
         rows.append({"hidden_units": int(n), "steps": recipe.steps, "seconds": seconds,
@@ -85,7 +85,8 @@ def sweep_horizon(parts, config: StudyConfig, recipe_name, grid_s, steps, seed, 
         row = {"horizon_s": float(h), "num_lags": prepared.num_lags}
         for name in LAG_MODELS:
             row[name] = rms(models.get(name), training.fit(name, prepared, config.linear)[0], prepared, "val")
-        recipe = config.recipe(recipe_name, steps=steps, budget_s=None)  # the same N and steps at every H
+        # the same N and steps at every H: no plan
+        recipe = config.recipe(recipe_name, steps=steps, budget_s=None, work_budget=None)
         params, _, seconds = fit_relu(prepared, recipe, jax.random.fold_in(key, i), progress)
         row["relu-net"] = rms(models.get("relu-net"), params, prepared, "val")
         row["relu_seconds"] = seconds
@@ -395,6 +396,7 @@ def relu_choice(report) -> dict:
     return {"hidden_units": report.config.hidden_units, "steps_planned": report.config.steps,
             "steps_run": max(ran) if ran else 0, "lam": plan.get("lam"), "unit_counts": plan.get("unit_counts"),
             "ridge_overall": plan.get("ridge_overall"), "matmul_dtype": report.config.matmul_dtype,
+            "budget": plan.get("budget"), "work": plan.get("work"),
             "step_ms": plan.get("step_ms"), "planned_s": plan.get("planned_s"), "setup_s": report.setup_s}
 
 

@@ -3,6 +3,7 @@ CLI/model.json record of the choice: planted coefficients, nested blocks, over-f
 
 import dataclasses
 import json
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -101,28 +102,44 @@ def test_unit_grid_and_steps_within():
     assert relu_budget.steps_within(1e6, 1e-3, r) == r.steps  # never more than the recipe's
     assert relu_budget.steps_within(0.0, 1e-3, r) == r.chunk  # at least one chunk
     planned = relu_budget.planned_recipe(r, 1000, 4000)
-    assert (planned.hidden_units, planned.steps, planned.budget_s, planned.eval_every) == (1000, 4000, None, 500)
+    assert (planned.hidden_units, planned.steps, planned.budget_s, planned.work_budget, planned.eval_every) == (
+        1000, 4000, None, None, 500)
     planned.validate()
 
 
-def test_budgeted_fit_records_its_plan_and_stays_within_the_grid(prepared):
+def test_the_work_budget_buys_steps_and_units_from_the_data_size_alone():
+    r = configs.fast_recipe()
+    steps_at = lambda recipe: lambda n: relu_budget.steps_for_work(recipe.work_budget, n, recipe)  # noqa: E731
+    assert [steps_at(r)(n) for n in (500, 1000, 2500)] == [5_000, 2_500, 1_000]
+    assert relu_budget.steps_for_work(1.0, 500, r) == r.chunk  # at least one chunk
+    # the paper's data size: the whole schedule at N = 500 only
+    assert relu_budget.affordable((2500, 1000, 500), steps_at(r), r) == (500,)
+    # a data set small enough for the 15-pass cap (300 steps) affords every N of the grid
+    small = dataclasses.replace(r, steps=relu_budget.step_cap(r, 9_000))
+    assert small.steps == 300 and relu_budget.affordable((2500, 1000, 500), steps_at(small), small) == (
+        2500, 1000, 500)
+    # the clock never enters: a timer that says every n is unaffordable changes nothing here
+    assert relu_budget.affordable((2500, 1000, 500), lambda n: 0, r) == (500,)
+
+
+def test_a_wall_clock_fit_records_its_plan_and_keeps_the_recipes_dtype(prepared):
     recipe = configs.tiny_recipe(hidden_units=12, budget_s=30.0, val_rows=64, patience=2, steps=400,
                                  budget_min_fraction=0.25, output_init="ridge", matmul_dtype="bfloat16")
-    params, report = relu_net.fit(prepared, recipe, jax.random.PRNGKey(0), progress=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        params, report = relu_net.fit(prepared, recipe, jax.random.PRNGKey(0), progress=False)
     plan = report.choice["budget"]
-    # bf16 and fp32 were both timed (unless this backend cannot run bf16 at all), and the faster one ran
-    assert report.config.matmul_dtype == plan["matmul_dtype"] in configs.MATMUL_DTYPES
-    if plan["dtype_step_ms"]:
-        assert set(plan["dtype_step_ms"]) == {"bfloat16", "float32"}
-        assert plan["matmul_dtype"] == relu_budget.faster_dtype(plan["dtype_step_ms"], "bfloat16")
-    else:
-        assert plan["matmul_dtype"] == "float32"
+    assert plan["budget"] == "time" and plan["deadline_s"] is not None and plan["step_ms"]
+    # the dtype is the recipe's setting, never a timing (float32 only where the backend has no bf16 at all)
+    no_bf16 = any("cannot run the bfloat16 step" in str(w.message) for w in caught)
+    assert report.config.matmul_dtype == plan["matmul_dtype"] == ("float32" if no_bf16 else "bfloat16")
     assert plan["hidden_units"] in relu_budget.unit_grid(12) == tuple(plan["unit_counts"])
     assert report.config.hidden_units == plan["hidden_units"] == params["heads"]["W"].shape[-1]
     assert plan["steps"] <= 400 and plan["steps"] % recipe.chunk == 0
-    assert np.asarray(plan["ridge_val_rms"]).shape == (len(plan["unit_counts"]), len(recipe.ridge_lambdas), 6)
+    assert plan["work"] == plan["steps"] * recipe.batch_size * plan["hidden_units"]
+    assert np.asarray(plan["ridge_val_rms"]).shape == (len(plan["ridge_counts"]), len(recipe.ridge_lambdas), 6)
     assert len(plan["lam"]) == 6 and all(v in recipe.ridge_lambdas for v in plan["lam"])
-    assert report.config.budget_s is None  # what ran is the plan
+    assert report.config.budget_s is None and report.config.work_budget is None  # what ran is the plan
     assert np.all(np.isfinite(report.best_val))
 
 
@@ -134,22 +151,22 @@ def test_the_deadline_stops_a_run_and_validates_its_last_chunk(prepared):
     result = loop.train(trainer, relu_net.init_state(heads, recipe), jax.random.PRNGKey(1), progress=False)
     last = result.history[-1]
     assert last["step"] == recipe.chunk and last.get("stopped_at_deadline") and "val" in last
+    # a replayed deadline stops at its step, whatever the clock says
+    replay = relu_net.Trainer(recipe, train, val, stop_step=2 * recipe.chunk)
+    result = loop.train(replay, relu_net.init_state(heads, recipe), jax.random.PRNGKey(1), progress=False)
+    assert result.history[-1]["step"] == 2 * recipe.chunk and result.history[-1].get("stopped_at_deadline")
 
 
-def test_float32_replaces_bf16_only_where_clearly_faster():
-    assert relu_budget.faster_dtype({"bfloat16": 1.0, "float32": 0.95}, "bfloat16") == "bfloat16"
-    assert relu_budget.faster_dtype({"bfloat16": 1.0, "float32": 0.6}, "bfloat16") == "float32"
-    assert relu_budget.faster_dtype({"bfloat16": 1.0}, "bfloat16") == "bfloat16"
-    assert relu_budget.faster_dtype({"float32": 1.0, "bfloat16": 0.1}, "float32") == "float32"
-
-
-def test_steps_given_turn_the_budget_off():
+def test_fast_plans_by_work_and_steps_given_turn_the_plan_off():
     fast = configs.fast_recipe()
-    assert fast.budget_s == configs.FAST_BUDGET_S
-    assert configs.with_steps(fast, 4000).budget_s is None
-    assert configs.paper_recipe().budget_s is None and configs.paper_recipe().output_init == "zero"
-    assert configs.tiny_recipe().budget_s is None
-    for bad in (dict(budget_s=-1.0), dict(val_rows=-1), dict(output_init="ones"), dict(ridge_lambdas=())):
+    assert fast.budget_s is None and fast.work_budget == configs.FAST_WORK_BUDGET and fast.planned
+    assert fast.matmul_dtype == "float32"  # the same arithmetic on every CPU
+    assert not configs.with_steps(fast, 4000).planned
+    assert not configs.paper_recipe().planned and configs.paper_recipe().output_init == "zero"
+    assert configs.paper_recipe().retries == 0  # the paper's recipe fails on a blow-up, as before
+    assert not configs.tiny_recipe().planned
+    for bad in (dict(budget_s=-1.0), dict(work_budget=0.0), dict(val_rows=-1), dict(output_init="ones"),
+                dict(ridge_lambdas=()), dict(backoff=1.0), dict(retries=-1)):
         with pytest.raises(HelijaxError):
             dataclasses.replace(fast, **bad).validate()
 

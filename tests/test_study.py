@@ -26,6 +26,12 @@ def run_dir(tmp_path_factory, toy_dir):
     return study.run_study(CI, seed=0, recipe="fast", data_dir=toy_dir, out_root=str(out), progress=False)
 
 
+def test_a_second_run_writes_byte_identical_metrics(run_dir, tmp_path, toy_dir):
+    again = study.run_study(CI, seed=0, recipe="fast", data_dir=toy_dir, out_root=str(tmp_path), progress=False)
+    first = open(os.path.join(run_dir, "metrics.json"), "rb").read()
+    assert open(os.path.join(again, "metrics.json"), "rb").read() == first
+
+
 def test_reproduce_writes_report_metrics_and_figures(run_dir):
     metrics = json.load(open(os.path.join(run_dir, "metrics.json")))
     expected = {"linear-accel", "linear-lag", "quadratic-lag", "linear-lag-states", "relu-net", "relu-net-ms",
@@ -145,12 +151,13 @@ def test_init_ablation_arm_backs_off_until_stable():
 def test_budgeted_relu_stage_and_report_name_what_chose_n():
     fixed = configs.paper().recipe("paper")
     assert study.relu_stage_label(fixed) == "N = 2500, paper"
-    budgeted = configs.paper().recipe("fast")
-    label = study.relu_stage_label(budgeted)
-    assert label.startswith("fast: N ≤ 2500") and f"{budgeted.budget_s:g} s" in label
+    planned = configs.paper().recipe("fast")
+    assert study.relu_stage_label(planned) == "fast: N ≤ 2500 and steps chosen within 1e+09 example-unit gradients"
+    timed = configs.paper().recipe("fast", budget_s=90.0)
+    assert study.relu_stage_label(timed) == "fast: N ≤ 2500 and steps chosen within 90 s of wall clock"
     assert report._budget_words(None) == "" and report._budget_words({"lambdas": [1.0]}) == ""
-    words = report._budget_words({"budget": {"ridge_counts": [1000, 500], "lam": [0.1, 1.0, 0.1]}})
-    assert "[1000, 500]" in words and "λ 0.1, 1" in words and "matmuls" not in words
-    words = report._budget_words({"budget": {"ridge_counts": [500], "lam": [0.1], "matmul_dtype": "float32",
-                                             "dtype_step_ms": {"bfloat16": 45.0, "float32": 30.0}}})
-    assert "float32 matmuls, the faster here (bfloat16 45.0 ms, float32 30.0 ms a step)" in words
+    words = report._budget_words({"budget": {"budget": "work", "ridge_counts": [1000, 500], "lam": [0.1, 1.0, 0.1]}})
+    assert "work budget" in words and "[1000, 500]" in words and "λ 0.1, 1" in words and "matmuls" not in words
+    words = report._budget_words({"budget": {"budget": "time", "ridge_counts": [500], "lam": [0.1],
+                                             "matmul_dtype": "float32"}})
+    assert "wall-clock budget" in words and "float32 matmuls (the recipe's setting)" in words

@@ -250,7 +250,8 @@ def test_recipes_hold_the_paper_values_and_reject_bad_ones():
     sched = optim.schedule(p.optimizer_config())  # the schedule halves at 100 000
     assert float(sched(99_999)) == pytest.approx(p.learning_rate) and float(sched(100_000)) == pytest.approx(
         p.learning_rate / 2)
-    assert (p.matmul_dtype, f.matmul_dtype, configs.tiny_recipe().matmul_dtype) == ("bfloat16", "bfloat16",
+    # paper: bf16 as before; fast: fp32, the same arithmetic on every CPU (bf16 is slower without bf16 units)
+    assert (p.matmul_dtype, f.matmul_dtype, configs.tiny_recipe().matmul_dtype) == ("bfloat16", "float32",
                                                                                      "float32")
     for bad in (dict(optimizer="rmsprop"), dict(init="zeros"), dict(steps=0), dict(learning_rate=-1.0),
                 dict(eval_every=75), dict(matmul_dtype="float16")):

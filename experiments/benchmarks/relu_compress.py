@@ -50,7 +50,7 @@ def relu_pair(quick: bool, relu_run: str | None):
         parts, _ = cache.load_or_simulate("tiny" if quick else "paper", 0, progress=False)
         p = configs.PROTOCOL
         prepared = pipeline.prepare(parts, p.rate_hz, p.horizon_s, 0, p.split)
-        recipe = configs.tiny_recipe() if quick else configs.fast_recipe(steps=FIT_STEPS, budget_s=None)
+        recipe = configs.tiny_recipe() if quick else configs.fast_recipe(steps=FIT_STEPS, work_budget=None)
         params, _ = training.fit("relu-net", prepared, recipe, jax.random.PRNGKey(0))
         model = Model(params=params, name="relu-net", rate_hz=prepared.rate_hz, window_len=prepared.num_lags + 1,
                       controls=tuple(prepared.control_names), predict_window=relu.predict_window)

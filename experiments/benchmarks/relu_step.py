@@ -12,7 +12,7 @@ Rows (each a full step: batch draw, forward, backward, optimiser update), all
                          "% of roofline paired" divides each timed call by a roofline sample
                          taken just before it
   library_paper_float32  the same with fp32 matmuls
-  library_fast(_float32) the fast recipe (Adam), bf16 and fp32
+  library_fast(_bfloat16) the fast recipe (Adam), fp32 (its own) and bf16
 model_shape_matmuls gives the two matmuls alone at these shapes: the step's ceiling.
 
 Whole-schedule wall times are extrapolated from measured steps/s (stated as such).
@@ -179,7 +179,7 @@ def run(quick: bool) -> dict:
     out["roofline_gflop_per_s_before"] = roofline(1024 if quick else 2048, 3 if quick else 5)
     rows = [library_variant(B, D, N, scan, reps), library_variant(B, D, N, scan, reps, "paper", "float32")]
     if not quick:
-        rows += [library_variant(B, D, N, scan, reps, "fast"), library_variant(B, D, N, scan, reps, "fast", "float32")]
+        rows += [library_variant(B, D, N, scan, reps, "fast", "bfloat16"), library_variant(B, D, N, scan, reps, "fast")]
         out["model_shape_matmuls"] = model_shape_matmuls(B, D, N, 20)
     out["roofline_gflop_per_s_after"] = roofline(1024 if quick else 2048, 3 if quick else 5)
     roof = max(out["roofline_gflop_per_s_before"], out["roofline_gflop_per_s_after"])
@@ -189,7 +189,7 @@ def run(quick: bool) -> dict:
     lib = rows[0]
     paper, fast = configs.paper_recipe(), configs.fast_recipe()
     out["paper_schedule_wall_min_extrapolated"] = paper.steps / lib["steps_per_s"] / 60
-    fast_row = next((r for r in rows if r["variant"] == "library_fast"), lib)
+    fast_row = next((r for r in rows if r["variant"] == "library_fast"), lib)  # fast's own dtype (float32)
     out["fast_schedule_wall_min_extrapolated"] = fast.steps / fast_row["steps_per_s"] / 60
     if not quick:
         mem = paper_fit_memory(N, steps=200)

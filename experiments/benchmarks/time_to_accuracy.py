@@ -11,7 +11,7 @@ call of its fit (data preparation, closed-form base, planning and checks include
 * the final validation and test RMS (fp32, whole splits) and the fit time.
 
 relu-net runs twice on the paper preset: ``relu-net`` is the ``fast`` recipe
-(budgeted, :mod:`helijax.training.relu_budget`); ``relu-net-fixed`` is the ``fast``
+(planned within its work budget, :mod:`helijax.training.relu_budget`); ``relu-net-fixed`` is the ``fast``
 recipe as it was before the budget (20 000 steps, the whole validation split
 every 2 000). Curves of budgeted relu-net are scored on its fixed validation
 subsample, the others on the whole split; final numbers are all whole-split.
@@ -50,8 +50,9 @@ def overall(rms) -> float:
 def fixed_fast_recipe(config) -> configs.ReluRecipe:
     """``fast`` as it was before the budget: 20 000 steps, no subsample, no early stop (the 'before' row)."""
     return configs.fast_recipe(hidden_units=config.relu_hidden_units, steps=20_000, batch_size=100,
-                               learning_rate=1e-3, chunk=500, eval_every=2_000, checkpoint_every=2_000, budget_s=None,
-                               val_rows=0, patience=0, output_init="zero").validate()
+                               learning_rate=1e-3, chunk=500, eval_every=2_000, checkpoint_every=2_000,
+                               work_budget=None, val_rows=0, patience=0, output_init="zero",
+                               matmul_dtype="bfloat16").validate()
 
 
 def timed_fit(name: str, prepared, config, key) -> dict:

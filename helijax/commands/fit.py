@@ -23,6 +23,7 @@ import jax
 from helijax import configs, evaluation, models, outputs, runs, training
 from helijax.commands.common import nonnegative_float, nonnegative_int, positive_float, positive_int, prepare_data
 from helijax.errors import HelijaxError
+from helijax.training import relu_budget
 
 RELU = ("relu-net", "relu-net-ms")
 MS = ("relu-net-ms",)
@@ -58,17 +59,25 @@ OPTIONS = {
                                  "default)"), RELU, "base"),
     "--init": ("relu_init", dict(choices=("exemplar", "gaussian"), help="initialisation (Section V-C)"), RELU,
                "init"),
-    "--steps": ("relu_steps", dict(type=positive_int, help="optimiser steps (paper 200000, fast: chosen within "
-                                   "its budget, at most 5000); the schedule keeps its shape; turns the budget "
+    "--steps": ("relu_steps", dict(type=positive_int, help="optimiser steps (paper 200000, fast: planned within "
+                                   "its work budget, at most 5000); the schedule keeps its shape; turns the plan "
                                    "off"), RELU, "steps"),
-    "--budget-s": ("relu_budget_s", dict(type=positive_float, help="wall seconds for the whole fit: N (down to a "
-                                         "fifth of --hidden-units), the output weight decay and the steps are "
-                                         "chosen on validation within it (fast's default; see relu_budget)"),
-                   RELU, "budget_s"),
+    "--work-budget": ("relu_work_budget", dict(type=positive_float, help="example-unit gradients per head "
+                                               "(steps x batch x N) the plan may spend: N (down to a fifth of "
+                                               "--hidden-units), the output weight decay and the steps are chosen "
+                                               "on validation within it, from the data alone (fast: 1e9)"),
+                      RELU, "work_budget"),
+    "--budget-s": ("relu_budget_s", dict(type=positive_float, help="opt-in: plan within this many wall seconds "
+                                         "for the whole fit instead of the work budget (the plan then depends on "
+                                         "the machine and its load; --plan replays it)"), RELU, "budget_s"),
+    "--plan": ("relu_plan", dict(metavar="RUN", help="replay the plan recorded by an earlier planned fit "
+                                 "(RUN or RUN/model.json): its N, weight decay, steps, dtype and where its deadline "
+                                 "stopped it; give the recipe flags that fit had"), RELU, None),
     "--learning-rate": ("relu_learning_rate", dict(type=positive_float, help="peak learning rate of the "
                                                    "mean-squared loss"), RELU, "learning_rate"),
     "--matmul-dtype": ("relu_matmul_dtype", dict(choices=configs.MATMUL_DTYPES, help="operand type of the step's "
-                                                 "two big matmuls (paper/fast: bfloat16)"), RELU, "matmul_dtype"),
+                                                 "two big matmuls (paper: bfloat16, fast: float32)"), RELU,
+                       "matmul_dtype"),
     "--checkpoint-every": ("checkpoint_every", dict(type=positive_int, help="steps between orbax checkpoints "
                                                    "(relu-deep checkpoints every chunk)"), RELU, None),
     "--deep-depth": ("deep_depth", dict(type=positive_int, help="hidden ReLU layers L ≥ 1 (the depth sweep's "
@@ -147,7 +156,9 @@ def config_from_args(model: str, args):
         # Keep the schedule's shape: halve at half the run, and check at least at the end.
         fields["decay_step"] = max(1, fields["steps"] // 2)
         fields["warmup_steps"] = min(recipe.warmup_steps, fields["steps"] // 10)
-        fields.setdefault("budget_s", None)  # steps given: run them (with --budget-s too: the most it may plan)
+        # steps given: run them, unplanned (with --budget-s too: the most it may plan)
+        fields.setdefault("budget_s", None)
+        fields.setdefault("work_budget", None)
     every = given.get("--checkpoint-every")
     if every is not None:
         chunk = min(recipe.chunk, every)
@@ -223,6 +234,11 @@ def validation_curve(history: list) -> list[dict]:
     return [{"step": h["step"], "elapsed_s": h.get("elapsed_s"), "val": h["val"]} for h in history if "val" in h]
 
 
+def backoffs(history: list) -> list[dict]:
+    """Each blow-up the run backed off from: the step it was rewound to, the new learning rate and why."""
+    return [{"step": h["step"], **h["backoff"]} for h in history if "backoff" in h]
+
+
 def validation_scores(name: str, params, prepared) -> dict | None:
     """The fitted model on the validation split, one step and in free runs (:data:`helijax.configs.ROLLOUT`)."""
     val = prepared.splits.get("val")
@@ -239,6 +255,7 @@ def validation_scores(name: str, params, prepared) -> dict | None:
 
 def run(args):
     config = config_from_args(args.model, args)
+    plan = None if args.relu_plan is None else relu_budget.plan_of_run(args.relu_plan)
     existed = os.path.isdir(args.out)
     workdir, staged = _workdir(args)
     created = workdir if staged is None and not args.resume and not existed else None
@@ -251,7 +268,7 @@ def run(args):
         ckpt = os.path.join(workdir, "checkpoints") if args.model in TRAINED else None
         t0 = time.perf_counter()
         params, report = training.fit(args.model, prepared, config, jax.random.PRNGKey(args.seed), checkpoint_dir=ckpt,
-                                      resume=args.resume, progress=not args.quiet)
+                                      resume=args.resume, progress=not args.quiet, plan=plan)
         seconds = time.perf_counter() - t0
         gap = generalisation(args.model, params, prepared)
         if gap.get("warning"):
@@ -262,6 +279,7 @@ def run(args):
                "dropped_parts": prepared.dropped_parts, "best_val": report.best_val, "best_step": report.best_step,
                "resumed_from": report.resumed_from, "train_rms": gap.get("train"), "val_rms": gap.get("val"),
                "choice": report.choice, "val_curve": validation_curve(report.history),
+               "backoffs": backoffs(report.history),
                "warnings": warnings, "val_rollout": (val_scores or {}).get("rollout")}
         runs.save_run(workdir, args.model, params, prepared, config=report.config,
                       data={"path": os.path.abspath(args.data), "sha256": digest}, fit=fit)

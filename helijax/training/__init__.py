@@ -42,12 +42,14 @@ def run_identity(name: str, prepared, config) -> dict:
 
 
 def fit(name: str, prepared, config=None, key=None, *, checkpoint_dir=None, resume: bool = False,
-        progress: bool = False):
+        progress: bool = False, plan: dict | None = None):
     """Fit model ``name`` to ``prepared``: ``-> (params, FitReport)``.
 
     ``config`` is the model's config class (:mod:`helijax.configs`; None:
     :func:`default_config`). Trained models write resumable checkpoints to
     ``checkpoint_dir`` when given; ``resume`` continues the run found there.
+    ``plan``: relu-net and relu-net-ms replay this recorded plan of an earlier fit
+    (:mod:`.relu_budget`) instead of planning.
     """
     spec = models.get(name)
     config = default_config(name) if config is None else config
@@ -64,21 +66,25 @@ def fit(name: str, prepared, config=None, key=None, *, checkpoint_dir=None, resu
     fitters = {"relu-net": relu_net.fit, "relu-net-ms": fit_relu_ms, "relu-deep": relu_deep.fit, "mlp": mlp.fit}
     if name not in fitters:
         raise HelijaxError(f"no trainer for model '{name}'")
+    if plan is not None and name not in ("relu-net", "relu-net-ms"):
+        raise HelijaxError(f"a recorded plan replays a relu-net fit, not {name}")
+    extra = {} if plan is None else {"plan": plan}
     try:
-        return fitters[name](prepared, config, key, checkpoints=checkpoints, progress=progress)
+        return fitters[name](prepared, config, key, checkpoints=checkpoints, progress=progress, **extra)
     finally:
         if checkpoints is not None:
             checkpoints.close()
 
 
-def fit_relu_ms(prepared, config: ReluMultistepRecipe, key, *, checkpoints=None, progress=False):
+def fit_relu_ms(prepared, config: ReluMultistepRecipe, key, *, checkpoints=None, progress=False, plan=None):
     """``relu-net-ms``: relu-net one step ahead (checkpointed, resumable), then the K-step fine-tune of its η.
 
     ``-> (params, FitReport)``; the report is the fine-tune's, its history led by the one-step fit's best
     validation RMS.
     """
     k_fit, k_tune = jax.random.split(key)
-    params, one_step = relu_net.fit(prepared, config.recipe, k_fit, checkpoints=checkpoints, progress=progress)
+    params, one_step = relu_net.fit(prepared, config.recipe, k_fit, checkpoints=checkpoints, progress=progress,
+                                    plan=plan)
     tuned, report = multistep.fine_tune_relu(params, prepared, config.multistep, k_tune, progress=progress)
     report.config = config
     report.history.insert(0, {"one_step_best_val": one_step.best_val, "one_step_best_step": one_step.best_step})

@@ -18,8 +18,15 @@ the closed-form base, η = 0, so a saved model is never worse on validation than
 its own base). It stops on a non-finite loss or parameter, keeping the last
 finite state, and on a finite blow-up: a validation score over ``VAL_BLOWUP``
 times the start's, or a chunk loss over ``LOSS_BLOWUP`` times the lowest so far
-for ``BLOWUP_CHUNKS`` chunks in a row. State, best and history are saved
-together as orbax checkpoints (:mod:`.checkpoints`).
+for ``BLOWUP_CHUNKS`` chunks in a row; a schedule with ``retries`` instead
+rewinds to its last validated or checkpointed state and continues with the
+trainer's ``backed_off()`` (a lower rate), recorded in the history. State, best
+and history are saved together as orbax checkpoints (:mod:`.checkpoints`).
+
+Nothing here reads the clock to decide anything, except an opt-in
+``deadline_s`` (relu-net's ``--budget-s``): without one a run is a function of
+its inputs and key, and its parameters are bit-identical on the same machine and
+software whatever the load. Elapsed seconds are recorded, never acted on.
 
 Axis legend: S steps of a chunk, G selection groups.
 """
@@ -68,7 +75,12 @@ class Schedule:
     groups: int = 1  # G; > 1: the best is chosen per leading-axis slice of every parameter
     select_best: bool = True  # False: the final parameters, whatever validation says
     patience: int | None = None  # early stopping: stop after this many validations without a new best
-    deadline_s: float | None = None  # stop after the chunk that passes this many wall seconds of this call
+    # stop after the chunk that passes this many training seconds, counted from the run's original start (a
+    # resumed run continues the clock of its history); only the opt-in wall-clock budget sets one
+    deadline_s: float | None = None
+    stop_step: int | None = None  # stop as at a deadline after the chunk that reaches this step (a replayed one)
+    retries: int = 0  # blow-ups the run backs off from (rewound, ``trainer.backed_off()``) before it fails
+    advice: str = "Lower its learning rate."  # what a blow-up's error tells the user to do
 
     def validate(self) -> "Schedule":
         for field in ("steps", "chunk", "eval_every", "checkpoint_every"):
@@ -154,7 +166,10 @@ def train(trainer, state: TrainState, run_key, *, checkpoints=None, progress: bo
 
     ``checkpoints`` (a :class:`~helijax.training.checkpoints.Checkpoints`) that
     already hold a step are resumed from. ``on_chunk(step)`` is called after each
-    chunk (tests use it to interrupt a run).
+    chunk (tests use it to interrupt a run). With ``schedule.retries`` a blow-up
+    rewinds the run to its last validated or checkpointed state and continues it
+    with ``trainer.backed_off()`` (a history entry ``{"step", "backoff"}`` records
+    it, so a resumed run backs off the same way).
     """
     sch = trainer.schedule.validate()
     has_val = trainer.has_validation
@@ -169,36 +184,59 @@ def train(trainer, state: TrainState, run_key, *, checkpoints=None, progress: bo
         if sch.select_best:
             best.update(state.params, score, int(state.step), sch.groups)
         history.append({"step": int(state.step), "val": score.tolist(), "elapsed_s": 0.0})
-    watch = _BlowUp(sch.name, history)
-    # validations since the last new best (early stopping); a resumed run counts from its history
-    stale = sum(1 for h in history if "val" in h and h["step"] > int(np.max(best.step)))
+    backoffs = sum(1 for h in history if "backoff" in h)
+    for _ in range(backoffs):  # a resumed run continues at the rate its history backed off to
+        trainer = trainer.backed_off()
+    watch = _BlowUp(sch.name, history, _advice(sch, backoffs))
+    stale = _stale(history, best)
     stopped = bool(history) and bool(history[-1].get("stopped_early"))
+    good = state  # what a blow-up rewinds to: the last validated or checkpointed state
     bar = _progress_bar(progress, sch.name, sch.steps, int(state.step))
-    started = time.perf_counter()
+    started = time.perf_counter() - max((h.get("elapsed_s", 0.0) for h in history), default=0.0)
     try:
         while int(state.step) < sch.steps and not stopped:
             length = min(sch.chunk, sch.steps - int(state.step))
-            new_state, metrics = trainer.advance(state, run_key, length)
-            _guard(new_state, metrics, state, checkpoints, best, history, sch.name)
-            state, step = new_state, int(new_state.step)
-            entry = {"step": step, **trainer.summary(metrics), "loss": float(np.mean(np.asarray(metrics["loss"]))),
-                     "elapsed_s": time.perf_counter() - started}
-            watch.loss(entry["loss"], step, state)
-            late = sch.deadline_s is not None and entry["elapsed_s"] >= sch.deadline_s and step < sch.steps
-            if has_val and (step % sch.eval_every == 0 or step == sch.steps or late):
-                score = trainer.val_score(state.params)
-                entry["val"] = score.tolist()
-                watch.validation(score, step, state)
-                if sch.select_best:
-                    stale = 0 if best.update(state.params, score, step, sch.groups) else stale + 1
+            try:
+                new_state, metrics = trainer.advance(state, run_key, length)
+                _guard(new_state, metrics, state, checkpoints if backoffs >= sch.retries else None, best, history,
+                       sch.name, watch.advice)
+                step = int(new_state.step)
+                entry = {"step": step, **trainer.summary(metrics), "loss": float(np.mean(np.asarray(metrics["loss"]))),
+                         "elapsed_s": time.perf_counter() - started}
+                watch.loss(entry["loss"], step, new_state)
+                late = step < sch.steps and ((sch.deadline_s is not None and entry["elapsed_s"] >= sch.deadline_s)
+                                             or (sch.stop_step is not None and step >= sch.stop_step))
+                validated = has_val and (step % sch.eval_every == 0 or step == sch.steps or late)
+                if validated:
+                    score = trainer.val_score(new_state.params)
+                    entry["val"] = score.tolist()
+                    watch.validation(score, step, new_state)
+            except TrainingDiverged as err:
+                if backoffs >= sch.retries:
+                    raise
+                backoffs += 1
+                trainer, state = trainer.backed_off(), good
+                history = [h for h in history if h["step"] <= int(good.step)]
+                history.append({"step": int(good.step), "backoff": {"learning_rate": trainer.learning_rate,
+                                                                    "reason": str(err)}})
+                stale = _stale(history, best)
+                watch.rewind(_advice(sch, backoffs))
+                _rewind_bar(bar, int(good.step))
+                continue
+            state = new_state
+            if validated and sch.select_best:
+                stale = 0 if best.update(state.params, score, step, sch.groups) else stale + 1
             stop = sch.patience is not None and stale >= sch.patience
             if stop:
                 entry["stopped_early"] = True
-            elif late:  # out of wall time: the last chunk was validated above
+            elif late:  # out of wall time (or at a replayed deadline's step): the last chunk was validated above
                 stop = entry["stopped_at_deadline"] = True
             history.append(entry)
-            if checkpoints is not None and (step % sch.checkpoint_every == 0 or step == sch.steps or stop):
+            saved = checkpoints is not None and (step % sch.checkpoint_every == 0 or step == sch.steps or stop)
+            if saved:
                 checkpoints.save(step, _payload(state, best), history)
+            if validated or saved:
+                good = state
             _tick(bar, length, entry)
             if on_chunk is not None:
                 on_chunk(step)
@@ -216,16 +254,37 @@ def train(trainer, state: TrainState, run_key, *, checkpoints=None, progress: bo
     return TrainResult(state, best.params, best.score, best.step, history, resumed_from)
 
 
+def _stale(history: list, best: _Best) -> int:
+    """Validations since the last new best (early stopping), from the history (a resumed or rewound run)."""
+    return sum(1 for h in history if "val" in h and h["step"] > int(np.max(best.step)))
+
+
+def _advice(sch: Schedule, backoffs: int) -> str:
+    if not backoffs:
+        return sch.advice
+    return f"{sch.advice} (The run had already backed off its learning rate {backoffs} times.)"
+
+
+def _rewind_bar(bar, step: int) -> None:
+    if bar is not None:
+        bar.n = step
+        bar.refresh()
+
+
 class _BlowUp:
     """Stops a run whose loss or validation score explodes while staying finite (see the module docstring)."""
 
-    def __init__(self, name: str, history: list):
-        self.name = name
+    def __init__(self, name: str, history: list, advice: str):
+        self.name, self.advice = name, advice
         start = [h for h in history if h.get("step") == 0 and "val" in h]
         self.start = np.asarray(start[0]["val"], np.float64) if start else None
         losses = [h["loss"] for h in history if "loss" in h]
         self.lowest = min(losses) if losses else np.inf
         self.run = 0
+
+    def rewind(self, advice: str) -> None:
+        """After a back-off: no blown-up chunks counted, the new advice."""
+        self.run, self.advice = 0, advice
 
     def loss(self, loss: float, step: int, state) -> None:
         self.run = self.run + 1 if loss > LOSS_BLOWUP * self.lowest else 0
@@ -233,8 +292,7 @@ class _BlowUp:
         if self.run >= BLOWUP_CHUNKS:
             raise TrainingDiverged(
                 f"{self.name}: training blew up: the loss has stayed above {LOSS_BLOWUP:g} times its lowest value "
-                f"({self.lowest:.4g}) for {self.run} chunks, now {loss:.4g} at step {step}. Lower the learning rate "
-                "(--learning-rate) or use --recipe fast.", state)
+                f"({self.lowest:.4g}) for {self.run} chunks, now {loss:.4g} at step {step}. {self.advice}", state)
 
     def validation(self, score_G, step: int, state) -> None:
         if self.start is None:
@@ -245,8 +303,7 @@ class _BlowUp:
             raise TrainingDiverged(
                 f"{self.name}: training blew up: validation score {float(score_G[worst]):.4g} at step {step} is "
                 f"{ratio_G[worst]:.3g} times that of the untrained start ({float(self.start[worst]):.4g}"
-                f"{f', group {worst}' if len(ratio_G) > 1 else ''}). Lower the learning rate (--learning-rate) or "
-                "use --recipe fast.", state)
+                f"{f', group {worst}' if len(ratio_G) > 1 else ''}). {self.advice}", state)
 
 
 def _finite(tree) -> bool:
@@ -254,8 +311,9 @@ def _finite(tree) -> bool:
                if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating))
 
 
-def _guard(new_state, metrics, last_good, checkpoints, best, history, name: str) -> None:
-    """Stop on a non-finite loss or parameter, keeping (and checkpointing) the last finite state."""
+def _guard(new_state, metrics, last_good, checkpoints, best, history, name: str, advice: str) -> None:
+    """Stop on a non-finite loss or parameter, keeping (and, given ``checkpoints``, checkpointing) the last finite
+    state."""
     loss = np.asarray(metrics["loss"])
     if np.all(np.isfinite(loss)) and _finite(new_state.params):
         return
@@ -266,8 +324,7 @@ def _guard(new_state, metrics, last_good, checkpoints, best, history, name: str)
         checkpoints.save(int(last_good.step), _payload(last_good, best), history)
     raise TrainingDiverged(
         f"{name}: training diverged: non-finite loss or parameters by step {first_bad}; kept the last finite "
-        f"state (step {int(last_good.step)}){' in the checkpoint' if kept else ''}. "
-        "Lower the learning rate (--learning-rate) or use --recipe fast.", last_good)
+        f"state (step {int(last_good.step)}){' in the checkpoint' if kept else ''}. {advice}", last_good)
 
 
 def _progress_bar(progress: bool, name: str, total: int, initial: int):

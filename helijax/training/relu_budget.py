@@ -1,17 +1,18 @@
-"""relu-net within a wall-clock budget: N, the output weight decay and the steps chosen on validation.
+"""relu-net's plan: N, the output weight decay and the steps, chosen on validation within a budget.
 
-``fit relu-net --budget-s S`` (and the ``fast`` recipe, whose default it is) plans
-the run after the closed-form base, so that the whole fit takes about S seconds:
+The ``fast`` recipe plans its run after the closed-form base, within a budget of
+**work** (``recipe.work_budget``, example-unit gradients per head: steps × batch
+× N). The plan reads no clock, so the same data, recipe and seed give the same
+plan on every machine, and bit-identical parameters on the same machine and
+software. ``fit relu-net --budget-s S`` asks for a **wall-clock** budget instead
+(opt-in; the plan then depends on the machine and its load):
 
-0. **The step's arithmetic.** The recipe's bf16 matmuls pay off only on a CPU
-   with bf16 matmul units; elsewhere (an AVX2-only machine) they run slower
-   than fp32. At the smallest n the step is timed in both, and fp32 replaces
-   bf16 where it is at least ``1 − DTYPE_MARGIN`` faster (:func:`faster_dtype`).
-1. **What the budget affords.** One timed trial at the smallest n of the grid
-   (``UNIT_FRACTIONS`` × N) gives a step's time; a step costs at most ∝ n, so
-   scaling it is a conservative estimate for the larger n. The n that can still
-   run ``recipe.budget_min_fraction`` of ``recipe.steps`` in what is left are
-   affordable (the smallest n when none is).
+1. **What the budget affords.** At each n of the grid (``UNIT_FRACTIONS`` × N) the
+   budget buys a number of steps: work / (batch · n), or, on the clock, the
+   steps whose timed cost fits in what is left (a trial at the smallest n first;
+   a step costs at most ∝ n). The n that can still run
+   ``recipe.budget_min_fraction`` of ``recipe.steps`` are affordable (the
+   smallest n when none is).
 2. **N and weight decay, in closed form, on validation.** The exemplar layer is
    drawn at N; its first n units are an exemplar layer of n units (the units are
    independent draws), so one set of ridge normal equations (:mod:`.relu_ridge`)
@@ -19,18 +20,21 @@ the run after the closed-form base, so that the whole fit takes about S seconds:
    ``recipe.ridge_lambdas`` on the validation subsample. Per head the best λ is
    kept; the n with the lowest overall validation RMS (f units, the paper's
    overall) is chosen, so a smaller n or a larger λ wins where the data over-fits.
-3. **Steps.** A timed trial at that n gives the steps that fit in what is left
-   (the cosine schedule is fitted to that length), at most ``recipe.steps`` and at
-   most ``recipe.max_epochs`` passes over the training windows (:func:`step_cap`:
-   a small data set gets the schedule it needs, not the whole budget).
+3. **Steps.** What the budget buys at that n, at most ``recipe.steps`` and at most
+   ``recipe.max_epochs`` passes over the training windows (:func:`step_cap`: a
+   small data set gets the schedule it needs, not the whole budget); the cosine
+   schedule is fitted to that length.
 4. **Training** starts from the chosen ridge output layer (``output_init``; its
    λ · mean unit power stays on as an L2 penalty on w, the ridge's objective),
-   validates on the fixed subsample every ``eval_every`` steps, stops early after
-   ``patience`` checks without a new best, and stops at the plan's deadline.
+   validates on the fixed subsample every ``eval_every`` steps and stops early
+   after ``patience`` checks without a new best; a wall-clock plan also stops at
+   its deadline, counted in training seconds from the run's original start.
 
-Timing makes the step count and dtype depend on the machine: the plan (n, λ,
-steps, dtype, the ridge table, the step times) is returned, saved in ``model.json`` and beside the
-checkpoints, and a resumed run replays it.
+The matmul dtype is the recipe's setting, never a timing. The plan (n, λ, steps,
+the ridge table; on the clock also the step times, the deadline and the step it
+stopped at) is returned, saved in ``model.json`` and beside the checkpoints: a
+resumed run replays it, and so does ``fit --plan RUN/model.json`` on a fresh fit
+(a replayed deadline stops at the recorded step, not on the clock).
 
 Axis legend: K unit counts, L λ values, H heads, N units.
 """
@@ -47,18 +51,20 @@ import numpy as np
 
 from helijax import outputs
 from helijax.configs import ReluRecipe
+from helijax.errors import HelijaxError
 from helijax.training import relu_ridge
 
 UNIT_FRACTIONS = (1.0, 0.4, 0.2)  # n tried, as fractions of recipe.hidden_units (largest first)
-DTYPE_MARGIN = 0.9  # fp32 replaces the recipe's bf16 where its step takes at most this fraction of bf16's
-TIMED_STEPS = 50  # steps of the one timed trial call (compiled ahead of time, thrown away)
+TIMED_STEPS = 50  # wall-clock plans: steps of the one timed trial call (compiled ahead of time, thrown away)
 FINAL_CHECK_FACTOR = 3.5  # the final fp32 check on the whole split costs about this × one subsample check per window
+EXTRAPOLATION_SLACK = 0.8  # wall-clock plans: an n whose extrapolated steps miss the need by more is not timed
 
 
 @dataclasses.dataclass(frozen=True)
 class Plan:
     """What the budget chose, and why (every number recorded in ``model.json``)."""
 
+    budget: str  # "work" (the recipe's work_budget) | "time" (the opt-in budget_s, on the clock)
     hidden_units: int
     steps: int
     lam: tuple  # [H] ridge λ per head (relative, see relu_ridge)
@@ -67,22 +73,16 @@ class Plan:
     ridge_counts: tuple  # the n the budget affords, scored in closed form (largest first)
     ridge_val_rms: list  # [K, L, H] validation RMS (f units) of every (n, λ) ridge output layer
     ridge_overall: list  # [K] overall validation RMS of each n at its per-head best λ
-    step_ms: dict  # {n: measured ms per step, validation share included} of the n timed
-    matmul_dtype: str  # the step's matmul operands: the recipe's, or float32 where that was faster
-    dtype_step_ms: dict  # {dtype: ms per step at the smallest n} of the dtypes timed ({} when only one ran)
-    planned_s: float  # seconds left for training when the plan was made (training stops there)
-    planned_at_s: float  # seconds into the fit when the plan was made
+    matmul_dtype: str  # the step's matmul operands: the recipe's setting (float32 where the backend has no bf16)
+    work: float  # example-unit gradients per head the planned steps cost: steps × batch × n
+    step_ms: dict  # time plans: {n: measured ms per step, validation share included} of the n timed ({}: work)
+    planned_s: float | None  # time plans: seconds left for training when the plan was made
+    planned_at_s: float | None  # time plans: seconds into the fit when the plan was made
+    deadline_s: float | None  # time plans: training stops after this many training seconds (None: work plans)
 
     def as_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-
-def faster_dtype(step_s_by_dtype: dict, preferred: str) -> str:
-    """``preferred``, unless float32's timed step takes at most ``DTYPE_MARGIN`` of its time."""
-    fp32 = step_s_by_dtype.get("float32")
-    if preferred == "float32" or fp32 is None or fp32 > DTYPE_MARGIN * step_s_by_dtype[preferred]:
-        return preferred
-    return "float32"
+        """As JSON has it (lists, string keys): a fresh plan equals the same plan read back from a file."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
 def unit_grid(num_units: int) -> tuple[int, ...]:
@@ -109,30 +109,27 @@ def choose_capacity(heads, data, val, recipe: ReluRecipe, key, target_std_H, cou
     return k, pick_KxH[k], table
 
 
-def affordable(counts, trial, left_s, recipe: ReluRecipe) -> tuple[int, ...]:
-    """The n of ``counts`` (largest first) that can run ``budget_min_fraction`` of the steps in ``left_s()``.
+def affordable(counts, steps_at, recipe: ReluRecipe) -> tuple[int, ...]:
+    """The n of ``counts`` (largest first) that can run ``budget_min_fraction`` of ``recipe.steps``.
 
-    ``trial(n)`` times a step at n. From the smallest n up, the next n is timed only
-    while it may fit: a step at a larger n is no cheaper than at a smaller one, and
-    once two n are timed a step's cost is extrapolated as fixed + per-unit (if that
-    misses the need by a fifth, the larger n are not tried). At least the smallest n.
+    ``steps_at(n)`` is what the budget buys at n. From the smallest n up, the next
+    n is asked only while the last one fits: a larger n never buys more steps. At
+    least the smallest n.
     """
     need = recipe.budget_min_fraction * recipe.steps
-    fits = lambda step_s: steps_within(left_s(), step_s, recipe) >= need  # noqa: E731
     up = sorted(counts)
-    timed = [(up[0], trial(up[0]))]
     best = up[0]
     for n in up[1:]:
-        (n0, t0), (n1, t1) = timed[0] if len(timed) == 1 else timed[-2], timed[-1]
-        if not fits(t1):
-            break
-        if len(timed) > 1 and steps_within(left_s(), t1 + (t1 - t0) * (n - n1) / (n1 - n0), recipe) < 0.8 * need:
-            break
-        timed.append((n, trial(n)))
-        if not fits(timed[-1][1]):
+        if steps_at(best) < need or steps_at(n) < need:
             break
         best = n
     return tuple(c for c in counts if c <= best)
+
+
+def steps_for_work(work: float, n: int, recipe: ReluRecipe) -> int:
+    """Whole chunks of steps that ``work`` example-unit gradients buy at n units, at most ``recipe.steps``,
+    at least one chunk."""
+    return _whole_chunks(work / (recipe.batch_size * n), recipe)
 
 
 def truncate(heads, n: int):
@@ -155,14 +152,16 @@ def step_cap(recipe: ReluRecipe, num_examples: int) -> int:
     (whole chunks, at least one): a small data set gets a schedule as long as it needs, not the budget's."""
     if recipe.max_epochs is None:
         return recipe.steps
-    steps = int(recipe.max_epochs * num_examples / recipe.batch_size) // recipe.chunk * recipe.chunk
-    return int(min(recipe.steps, max(recipe.chunk, steps)))
+    return _whole_chunks(recipe.max_epochs * num_examples / recipe.batch_size, recipe)
 
 
 def steps_within(seconds: float, step_s: float, recipe: ReluRecipe) -> int:
     """Whole chunks of steps that fit in ``seconds``, at most ``recipe.steps``, at least one chunk."""
-    steps = int(seconds / max(step_s, 1e-9)) // recipe.chunk * recipe.chunk
-    return int(min(recipe.steps, max(recipe.chunk, steps)))
+    return _whole_chunks(seconds / max(step_s, 1e-9), recipe)
+
+
+def _whole_chunks(steps: float, recipe: ReluRecipe) -> int:
+    return int(min(recipe.steps, max(recipe.chunk, int(steps) // recipe.chunk * recipe.chunk)))
 
 
 def planned_recipe(recipe: ReluRecipe, hidden_units: int, steps: int) -> ReluRecipe:
@@ -170,7 +169,7 @@ def planned_recipe(recipe: ReluRecipe, hidden_units: int, steps: int) -> ReluRec
     every = max(recipe.chunk, min(recipe.eval_every, steps // 4) // recipe.chunk * recipe.chunk)
     return dataclasses.replace(recipe, hidden_units=hidden_units, steps=steps,
                                warmup_steps=min(recipe.warmup_steps, steps // 10), eval_every=every,
-                               checkpoint_every=every, budget_s=None)
+                               checkpoint_every=every, budget_s=None, work_budget=None)
 
 
 PLAN_JSON = "budget-plan.json"  # beside a run's checkpoints: the plan a resumed run replays
@@ -187,8 +186,23 @@ def load_plan(checkpoints) -> dict | None:
         return json.load(fh)
 
 
-def save_plan(checkpoints, plan: Plan) -> None:
+def save_plan(checkpoints, plan: dict) -> None:
     """Write ``plan`` beside the checkpoints (atomically), so that ``--resume`` trains the same run."""
-    if checkpoints is None:
+    if checkpoints is None or plan is None:
         return
-    outputs.write_text_atomic(os.path.join(checkpoints.directory, PLAN_JSON), json.dumps(plan.as_dict(), indent=1))
+    outputs.write_text_atomic(os.path.join(checkpoints.directory, PLAN_JSON), json.dumps(plan, indent=1))
+
+
+def plan_of_run(path: str) -> dict:
+    """The plan a fitted relu-net run recorded (``RUN`` or ``RUN/model.json``), for ``fit --plan``."""
+    file = os.path.join(path, "model.json") if os.path.isdir(path) else path
+    try:
+        with open(file) as fh:
+            doc = json.load(fh)
+    except (OSError, ValueError) as err:
+        raise HelijaxError(f"{file}: cannot read a run's model.json ({err})") from None
+    plan = ((doc.get("fit") or {}).get("choice") or {}).get("budget") if isinstance(doc, dict) else None
+    if not isinstance(plan, dict) or "hidden_units" not in plan or "ridge_counts" not in plan:
+        raise HelijaxError(f"{file}: records no relu-net plan (fit.choice.budget); only a planned relu-net fit "
+                           "(the fast recipe, or --budget-s) can be replayed")
+    return plan

@@ -314,13 +314,26 @@ class Trainer:
     """relu-net for :func:`helijax.training.loop.train`: six heads, chosen head by head."""
 
     def __init__(self, recipe: ReluRecipe, data: TrainData, val: TrainData | None, mesh=None, l2_H=None,
-                 deadline_s: float | None = None):
+                 deadline_s: float | None = None, stop_step: int | None = None):
         self.recipe, self.data, self.val, self.mesh, self.l2_H = recipe, data, val, mesh, l2_H
+        advice = "Lower the learning rate (--learning-rate)" + ("" if recipe.name == "fast" else
+                                                                 " or use --recipe fast")
         self.schedule = Schedule(name="relu-net", steps=recipe.steps, chunk=recipe.chunk,
                                  eval_every=recipe.eval_every, checkpoint_every=recipe.checkpoint_every,
                                  max_to_keep=recipe.max_to_keep, groups=relu.NUM_HEADS,
-                                 patience=recipe.patience or None, deadline_s=deadline_s)
+                                 patience=recipe.patience or None, deadline_s=deadline_s, stop_step=stop_step,
+                                 retries=recipe.retries, advice=advice + ".")
         self.has_validation = val is not None
+
+    @property
+    def learning_rate(self) -> float:
+        return self.recipe.learning_rate
+
+    def backed_off(self) -> "Trainer":
+        """The same run at ``recipe.backoff`` × its learning rate (the loop rewinds it after a blow-up)."""
+        recipe = dataclasses.replace(self.recipe, learning_rate=self.recipe.learning_rate * self.recipe.backoff)
+        return Trainer(recipe, self.data, self.val, self.mesh, self.l2_H, self.schedule.deadline_s,
+                       self.schedule.stop_step)
 
     def advance(self, state, run_key, length):
         return advance(state, self.data, run_key, self.recipe, length, self.mesh, self.l2_H)
@@ -352,13 +365,19 @@ class FitReport:
     setup_s: float | None = None  # wall seconds from the call to the first training step (base, init, ridge)
 
 
-def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, mesh=None, on_chunk=None):
+def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, mesh=None, on_chunk=None,
+        plan: dict | None = None):
     """Fit the ReLU Network Model (Eq. 6) to ``prepared``: base first, then the six heads. ``-> (params, FitReport)``.
 
     Returned ``params`` act on raw windows (standardisation folded in) and hold the
-    per-head best-on-validation heads.
+    per-head best-on-validation heads. A planned recipe (a work or wall-clock
+    budget) plans N, λ and the steps first (:mod:`.relu_budget`); ``plan``, one
+    such fit's record (``model.json``'s ``fit.choice.budget``), is replayed exactly.
     """
     recipe.validate()
+    if plan is not None and not recipe.planned:
+        raise HelijaxError("a recorded plan replays a planned fit: the recipe must plan (the fast recipe without "
+                           "--steps, or --budget-s)")
     started = time.perf_counter()
     base, data, val = prepare_data(prepared, recipe)
     key_init, key_run = jax.random.split(key)
@@ -368,24 +387,27 @@ def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, m
     if mesh is not None:
         parallel.check_batch(mesh, recipe.batch_size)
         data = parallel.replicate(mesh, data)
-    l2_H, deadline_s, plan = None, None, None
-    if recipe.budget_s is not None:
-        plan = plan_budget(heads, data, val_train, val, recipe, jax.random.fold_in(key_init, 2), key_run, started,
-                           checkpoints, mesh)
-        recipe, heads, l2_H = plan["recipe"], plan["heads"], plan["l2"]
-        choice = {"budget": plan["record"]}
+    # bf16 on a backend without bf16 matmuls: fp32 (a capability, found before any plan; never a timing)
+    probe = relu_budget.truncate(heads, relu_budget.unit_grid(recipe.hidden_units)[-1]) if recipe.planned else heads
+    recipe = runnable_recipe(recipe, init_state(probe, recipe), data, key_run, mesh)
+    l2_H, record = None, None
+    if recipe.planned:
+        planned = plan_budget(heads, data, val_train, val, recipe, jax.random.fold_in(key_init, 2), key_run, started,
+                              checkpoints, mesh, replay=plan)
+        recipe, heads, l2_H, record = planned["recipe"], planned["heads"], planned["l2"], planned["record"]
+        choice = {"budget": record}
     else:
         heads, choice = output_start(heads, data, val_train, recipe, jax.random.fold_in(key_init, 2))
     state = init_state(heads, recipe)
     if mesh is not None:
         state = parallel.replicate(mesh, state)
-    if plan is None:  # a plan's timed trials have run this very step already
-        recipe = runnable_recipe(recipe, state, data, key_run, mesh)
     setup_s = time.perf_counter() - started
-    if plan is not None:  # what is left of the plan's training time, from now
-        deadline_s = max(0.0, plan["record"]["planned_s"] - (setup_s - plan["record"]["planned_at_s"]))
-    result = train(Trainer(recipe, data, val_train, mesh, l2_H, deadline_s), state, key_run,
+    deadline_s, stop_step = _deadline(record, setup_s)
+    relu_budget.save_plan(checkpoints, record)
+    result = train(Trainer(recipe, data, val_train, mesh, l2_H, deadline_s, stop_step), state, key_run,
                    checkpoints=checkpoints, progress=progress, on_chunk=on_chunk)
+    if record is not None:  # where a wall-clock plan's deadline stopped it: what a replay stops at
+        record["deadline_step"] = next((h["step"] for h in result.history if h.get("stopped_at_deadline")), None)
     heads = relu.fold_standardisation(result.best_params, data.mean_D, data.inv_std_D, data.target_std_H)
     params, final_val = never_worse_than_base({"base": base, "heads": heads}, prepared.splits.get("val"))
     # chosen on the subsample, scored on the whole split (the fp32 check's numbers)
@@ -395,77 +417,122 @@ def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, m
     return params, report
 
 
-def plan_budget(heads, data, val_train, val, recipe: ReluRecipe, key, run_key, started: float, checkpoints=None,
-                mesh=None) -> dict:
-    """The run :mod:`.relu_budget` plans within ``recipe.budget_s`` seconds from ``started``.
+def _deadline(record: dict | None, setup_s: float) -> tuple[float | None, int | None]:
+    """``-> (deadline in training seconds, or None; step to stop at, or None)`` of a plan's record.
 
-    ``-> {"recipe", "heads", "l2" [H] or None, "record"}``; a resumed run
-    (``checkpoints`` holding a plan) replays the saved N and steps.
+    A work plan has neither. A wall-clock plan stops at what was left of its budget
+    when training began (a resumed run keeps the deadline its plan recorded); a
+    replayed plan stops at the step its original stopped at, not on the clock.
+    """
+    if record is None:
+        return None, None
+    if record.get("replayed"):
+        return None, record.get("deadline_step")
+    if record["budget"] == "work":
+        return None, None
+    if record.get("deadline_s") is None:
+        record["deadline_s"] = max(0.0, record["planned_s"] - (setup_s - record["planned_at_s"]))
+    return record["deadline_s"], None
+
+
+def plan_budget(heads, data, val_train, val, recipe: ReluRecipe, key, run_key, started: float, checkpoints=None,
+                mesh=None, replay: dict | None = None) -> dict:
+    """The run :mod:`.relu_budget` plans within ``recipe.work_budget`` (or ``recipe.budget_s`` seconds from
+    ``started``): ``-> {"recipe", "heads", "l2" [H] or None, "record"}``.
+
+    A resumed run (``checkpoints`` holding a plan) and ``replay`` (a recorded plan)
+    replay the saved N, steps and dtype; λ comes from the same ridge table.
     """
     recipe = dataclasses.replace(recipe, steps=relu_budget.step_cap(recipe, data.index.shape[0]))
     counts = relu_budget.unit_grid(recipe.hidden_units)
-    saved = relu_budget.load_plan(checkpoints)  # a resumed run: the n, steps and dtype it was planned with
-    recipe, timing, dtype_ms = _choose_dtype(heads, counts[-1], data, val_train, recipe, run_key, mesh, saved)
-
-    def trial(n):  # each n is timed once
-        if n not in timing:
-            timing[n] = _timed_trial(heads, n, data, val_train, recipe, run_key, mesh)
-        return _per_step_s(timing[n], recipe)
-
-    final_s = _final_check_s(timing[counts[-1]][2], val_train, val)
-    left_s = lambda: recipe.budget_s - (time.perf_counter() - started) - final_s  # noqa: E731
-    if saved is None:
-        affordable = relu_budget.affordable(counts, trial, left_s, recipe)
-    else:
-        affordable = tuple(c for c in counts if c <= saved["hidden_units"])
-    n, table, pick_H = affordable[0], None, None
-    if val_train is not None:  # validation's choice among the affordable n (the data may want fewer units)
-        k, pick_H, table = relu_budget.choose_capacity(relu_budget.truncate(heads, affordable[0]), data, val_train,
-                                                       dataclasses.replace(recipe, hidden_units=affordable[0]), key,
-                                                       data.target_std_H, counts=affordable)
-        n = affordable[k] if saved is None else affordable[0]
-        pick_H = table["pick"][affordable.index(n)]
-    if n not in timing:
-        trial(n)
-    steps = relu_budget.steps_within(left_s(), _per_step_s(timing[n], recipe), recipe)
+    saved = relu_budget.load_plan(checkpoints)
+    if saved is None and replay is not None:
+        saved = dict(replay, replayed=True)
+    clock = None
     if saved is not None:
-        steps = saved["steps"]
-    heads, l2_H, lam_H = _planned_heads(relu_budget.truncate(heads, n), table, affordable, n, pick_H, recipe)
-    plan = relu_budget.Plan(
-        hidden_units=int(n), steps=int(steps), lam=tuple(float(v) for v in lam_H),
-        l2=tuple(float(v) for v in (np.zeros(relu.NUM_HEADS) if l2_H is None else np.asarray(l2_H))),
-        unit_counts=tuple(int(c) for c in counts), ridge_counts=tuple(int(c) for c in affordable),
-        ridge_val_rms=[] if table is None else np.asarray(table["rms_f"]).tolist(),
-        ridge_overall=[] if table is None else np.asarray(table["overall"]).tolist(),
-        step_ms={int(c): 1e3 * _per_step_s(t, recipe) for c, t in timing.items()}, matmul_dtype=recipe.matmul_dtype,
-        dtype_step_ms=dtype_ms, planned_s=float(left_s()), planned_at_s=float(time.perf_counter() - started))
-    relu_budget.save_plan(checkpoints, plan)
-    return {"recipe": relu_budget.planned_recipe(timing[n][0], n, steps), "heads": heads, "l2": l2_H,
-            "record": plan.as_dict()}
-
-
-def _choose_dtype(heads, n: int, data, val_train, recipe: ReluRecipe, run_key, mesh=None, saved=None):
-    """The step's matmul dtype (:func:`relu_budget.faster_dtype`), timed at ``n``:
-    ``-> (recipe in that dtype, {n: its timed trial}, {dtype: ms per step})``; a resumed run keeps its plan's."""
-    if saved is not None and "matmul_dtype" in saved:
+        _check_replayable(saved, counts)
         recipe = dataclasses.replace(recipe, matmul_dtype=saved["matmul_dtype"])
-    trials = {recipe.matmul_dtype: _timed_trial(heads, n, data, val_train, recipe, run_key, mesh)}
-    if trials[recipe.matmul_dtype][0].matmul_dtype != recipe.matmul_dtype:  # the backend cannot run it at all
-        recipe = dataclasses.replace(recipe, matmul_dtype="float32")
-        return recipe, {n: trials.popitem()[1]}, {}
-    if saved is None and recipe.matmul_dtype != "float32":
-        fp32 = dataclasses.replace(recipe, matmul_dtype="float32")
-        trials["float32"] = _timed_trial(heads, n, data, val_train, fp32, run_key, mesh)
-    step_s = {dtype: _per_step_s(t, recipe) for dtype, t in trials.items()}
-    dtype = relu_budget.faster_dtype(step_s, recipe.matmul_dtype)
-    ms = {d: 1e3 * v for d, v in step_s.items()} if len(trials) > 1 else {}
-    return dataclasses.replace(recipe, matmul_dtype=dtype), {n: trials[dtype]}, ms
+        affordable = tuple(int(c) for c in saved["ridge_counts"])
+        steps_at = lambda n: int(saved["steps"])  # noqa: E731
+    elif recipe.budget_s is not None:
+        clock = _Clock(heads, counts[-1], data, val_train, val, recipe, run_key, started, mesh)
+        affordable = relu_budget.affordable(counts, clock.steps_at, recipe)
+        steps_at = clock.steps_at
+    else:
+        steps_at = lambda n: relu_budget.steps_for_work(recipe.work_budget, n, recipe)  # noqa: E731
+        affordable = relu_budget.affordable(counts, steps_at, recipe)
+    n, table, pick_H = affordable[0] if saved is None else int(saved["hidden_units"]), None, None
+    if val_train is not None:  # validation's choice among the affordable n (the data may want fewer units)
+        k, _, table = relu_budget.choose_capacity(relu_budget.truncate(heads, affordable[0]), data, val_train,
+                                                  dataclasses.replace(recipe, hidden_units=affordable[0]), key,
+                                                  data.target_std_H, counts=affordable)
+        n = affordable[k] if saved is None else n
+        pick_H = table["pick"][affordable.index(n)]
+    steps = steps_at(n)
+    heads, l2_H, lam_H = _planned_heads(relu_budget.truncate(heads, n), table, affordable, n, pick_H, recipe)
+    if saved is not None:
+        record = saved
+    else:
+        record = relu_budget.Plan(
+            budget="work" if clock is None else "time", hidden_units=int(n), steps=int(steps),
+            lam=tuple(float(v) for v in lam_H),
+            l2=tuple(float(v) for v in (np.zeros(relu.NUM_HEADS) if l2_H is None else np.asarray(l2_H))),
+            unit_counts=tuple(int(c) for c in counts), ridge_counts=tuple(int(c) for c in affordable),
+            ridge_val_rms=[] if table is None else np.asarray(table["rms_f"]).tolist(),
+            ridge_overall=[] if table is None else np.asarray(table["overall"]).tolist(),
+            matmul_dtype=recipe.matmul_dtype, work=float(steps * recipe.batch_size * n),
+            step_ms={} if clock is None else clock.step_ms(),
+            planned_s=None if clock is None else float(clock.left_s()),
+            planned_at_s=None if clock is None else float(time.perf_counter() - started),
+            deadline_s=None).as_dict()
+    return {"recipe": relu_budget.planned_recipe(recipe, n, steps), "heads": heads, "l2": l2_H, "record": record}
 
 
-def _per_step_s(timed, recipe: ReluRecipe) -> float:
-    """Seconds per step of a timed trial, its share of the validation checks included."""
-    _, step_s, check_s = timed
-    return step_s + check_s / min(recipe.eval_every, recipe.steps)
+def _check_replayable(saved: dict, counts: tuple) -> None:
+    if tuple(saved.get("unit_counts", ())) != counts:
+        raise HelijaxError(f"the recorded plan chose among N = {list(saved.get('unit_counts', []))}, this recipe's "
+                           f"grid is {list(counts)}: replay it with the --hidden-units it was planned with")
+
+
+class _Clock:
+    """The opt-in wall-clock budget's costs: the steps that fit at n, from timed trials (each n timed once)."""
+
+    def __init__(self, heads, smallest: int, data, val_train, val, recipe: ReluRecipe, run_key, started, mesh=None):
+        self.heads, self.data, self.val_train, self.recipe = heads, data, val_train, recipe
+        self.run_key, self.started, self.mesh = run_key, started, mesh
+        self.timing = {}
+        self._time(smallest)
+        self.final_s = _final_check_s(self.timing[smallest][1], val_train, val)
+
+    def _time(self, n: int) -> None:
+        if n not in self.timing:
+            self.timing[n] = _timed_trial(self.heads, n, self.data, self.val_train, self.recipe, self.run_key,
+                                          self.mesh)
+
+    def per_step_s(self, n: int) -> float:
+        """Seconds per step at n, its share of the validation checks included."""
+        step_s, check_s = self.timing[n]
+        return step_s + check_s / min(self.recipe.eval_every, self.recipe.steps)
+
+    def left_s(self) -> float:
+        return self.recipe.budget_s - (time.perf_counter() - self.started) - self.final_s
+
+    def steps_at(self, n: int) -> int:
+        """The steps that fit at n in what is left; an n whose cost, extrapolated as fixed + per unit from the
+        two largest n timed, misses the need by more than ``EXTRAPOLATION_SLACK`` is not timed (0)."""
+        if n not in self.timing:
+            below = sorted(self.timing)[-2:]
+            if len(below) == 2:
+                (n0, n1), (t0, t1) = below, [self.per_step_s(c) for c in below]
+                guess = t1 + (t1 - t0) * (n - n1) / (n1 - n0)
+                need = self.recipe.budget_min_fraction * self.recipe.steps
+                if relu_budget.steps_within(self.left_s(), guess, self.recipe) < relu_budget.EXTRAPOLATION_SLACK * need:
+                    return 0
+            self._time(n)
+        return relu_budget.steps_within(self.left_s(), self.per_step_s(n), self.recipe)
+
+    def step_ms(self) -> dict:
+        return {int(n): 1e3 * self.per_step_s(n) for n in self.timing}
 
 
 def _final_check_s(check_s: float, val_train, val) -> float:
@@ -492,21 +559,15 @@ def _planned_heads(heads, table, counts, n: int, pick_H, recipe: ReluRecipe):
 
 
 def _timed_trial(heads, n: int, data, val_train, recipe: ReluRecipe, run_key, mesh=None):
-    """``-> (recipe at n, seconds per step, seconds per validation check)``, timed on thrown-away calls
-    (drawing the minibatches included); a bf16 step this backend cannot run falls back to fp32, as in
-    :func:`runnable_recipe`."""
+    """``-> (seconds per step, seconds per validation check)`` at n, timed on thrown-away calls (drawing the
+    minibatches included)."""
     trial = relu_budget.planned_recipe(recipe, n, recipe.steps)
     state = init_state(relu_budget.truncate(heads, n), trial)
-    try:
-        step_s = _warm_step_s(state, data, trial, run_key, mesh)
-    except jax.errors.JaxRuntimeError as err:
-        _warn_fp32(trial, err)
-        trial = dataclasses.replace(trial, matmul_dtype="float32")
-        step_s = _warm_step_s(state, data, trial, run_key, mesh)
+    step_s = _warm_step_s(state, data, trial, run_key, mesh)
     check_s = 0.0
     if val_train is not None:
         check_s = relu_budget.time_step(lambda: residual_rms(state.params, val_train, matmul_dtype=trial.matmul_dtype))
-    return trial, step_s, check_s
+    return step_s, check_s
 
 
 def _warm_step_s(state, data, recipe: ReluRecipe, run_key, mesh=None) -> float:
