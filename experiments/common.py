@@ -5,8 +5,8 @@ import sys
 
 from helijax import configs
 from helijax.commands.common import nonnegative_int
-from helijax.data import cache
 from helijax.errors import HelijaxError
+from helijax.sim import cache
 
 
 def run(experiment, doc: str, argv=None) -> int:

@@ -25,3 +25,12 @@ def not_a_file(path, missing: str = "missing file") -> str:
             "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else
             "not a plain file")
     return f"not a regular file ({kind})"
+
+
+def read_plain_file(path, error=HelijaxError) -> bytes:
+    """The bytes of ``path``, or ``error("path: why")`` where it is no readable regular file (:func:`not_a_file`)."""
+    problem = not_a_file(path)
+    if problem:
+        raise error(f"{path}: {problem}")
+    with open(path, "rb") as fh:
+        return fh.read()

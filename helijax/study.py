@@ -2,7 +2,7 @@
 
 ``helijax reproduce`` (and ``make reproduce``) call :func:`run_study`. Stages:
 
-1. data — the simulator's preset (cached by :mod:`helijax.data.cache`) or a
+1. data — the simulator's preset (cached by :mod:`helijax.sim.cache`) or a
    dataset directory (``--data``, e.g. from ``helijax import-stanford``);
 2. the protocol of Section V (50 Hz, H = 0.5 s, 10 s parts split by part);
 3. the baselines of Section III and the extended Linear Lag ablation;
@@ -33,10 +33,11 @@ import numpy as np
 
 from helijax import evaluation, features, models, mpc, outputs, plots, report, runs, sweeps, training
 from helijax.configs import ReluMultistepRecipe, StudyConfig
-from helijax.data import cache, pipeline
+from helijax.data import pipeline
 from helijax.dynamics import F_NAMES
 from helijax.fitted import compress
 from helijax.models import linear, predict_split, relu
+from helijax.sim import cache
 from helijax.training import multistep
 from helijax.version import __version__
 

@@ -20,8 +20,9 @@ import numpy as np
 
 from helijax import configs, evaluation, features, models, outputs, plots, rollout, text, training
 from helijax.configs import DeepConfig, MultistepConfig, RolloutConfig, StudyConfig
-from helijax.data import cache, pipeline
+from helijax.data import pipeline
 from helijax.models import deep, linear, relu
+from helijax.sim import cache
 from helijax.training import multistep, relu_deep, relu_net
 from helijax.training.loop import TrainingDiverged
 

@@ -166,7 +166,8 @@ def test_cli_writes_the_same_dataset(tiny, tmp_path, capsys):
 def test_simulated_flights_through_the_stanford_import_path(tiny, tmp_path, capsys):
     """simulate --format stanford -> import-stanford gives the simulator's own parts at 50 Hz (the study's route)."""
     from helijax.cli import main
-    from helijax.data import cache, pipeline
+    from helijax.data import pipeline
+    from helijax.sim import cache
 
     logs = tmp_path / "logs"
     assert main(["simulate", "--preset", "tiny", "--format", "stanford", "--out", str(logs), "--no-progress"]) == 0

@@ -63,8 +63,7 @@ def test_cache_identity_covers_vehicle_measurement_and_sensors():
 
 def test_cli_vehicle_choices_are_the_airframes(capsys):
     from helijax import cli
-    from helijax.data import cache
-    from helijax.sim import AIRFRAMES
+    from helijax.sim import AIRFRAMES, cache
 
     parser = cli.build_parser()
     for name in AIRFRAMES:

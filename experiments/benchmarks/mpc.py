@@ -39,9 +39,10 @@ import jax.numpy as jnp
 
 from experiments.benchmarks import relu_compress
 from helijax import configs, mpc, training
-from helijax.data import cache, pipeline
+from helijax.data import pipeline
 from helijax.models import CLOSED_FORM, deep, get, mlp
 from helijax.mpc import closed_loop, controller, plant, tasks
+from helijax.sim import cache
 
 
 def _prepared(quick: bool):

@@ -23,10 +23,11 @@ import jax
 import numpy as np
 
 from helijax import configs, evaluation, fitted, rollout, runs, training
-from helijax.data import cache, load_dataset, pipeline
+from helijax.data import load_dataset, pipeline
 from helijax.dynamics import F_NAMES
 from helijax.fitted import Model
 from helijax.models import one_step_rms, relu
+from helijax.sim import cache
 
 TOLERANCE = 0.01  # relative change allowed on every reported figure (issue 21 §3)
 FIT_STEPS = 2000  # fast-recipe steps of the fallback fit (every head below the paper schedule's best by then)

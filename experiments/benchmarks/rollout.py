@@ -16,8 +16,9 @@ import time
 import jax
 
 from helijax import configs, features, models, rollout, training
-from helijax.data import cache, pipeline
+from helijax.data import pipeline
 from helijax.models import deep, linear, relu
+from helijax.sim import cache
 
 
 def _prepared(quick: bool):

@@ -31,7 +31,8 @@ import jax
 import numpy as np
 
 from helijax import configs, evaluation, models, plots
-from helijax.data import cache, pipeline
+from helijax.data import pipeline
+from helijax.sim import cache
 from helijax.sweeps import keep_training_parts
 from helijax.training import fit as fit_model
 from helijax.training import mlp as mlp_training

@@ -4,9 +4,10 @@ import dataclasses
 
 from helijax import configs, study
 from helijax.commands.common import nonnegative_int
-from helijax.data import cache, pipeline
+from helijax.data import pipeline
 from helijax.data.dataset import load_dataset
 from helijax.errors import HelijaxError
+from helijax.sim import cache
 
 
 def register(sub):

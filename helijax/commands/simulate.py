@@ -6,8 +6,8 @@ import time
 
 from helijax import outputs
 from helijax.commands.common import nonnegative_int
-from helijax.data import cache, save_dataset
-from helijax.sim import AIRFRAMES, get_preset, simulate
+from helijax.data import save_dataset
+from helijax.sim import AIRFRAMES, cache, get_preset, simulate
 
 
 def register(sub):

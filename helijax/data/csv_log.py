@@ -34,7 +34,7 @@ from helijax import rotations
 from helijax.configs import PROTOCOL
 from helijax.data import streams, trajectory
 from helijax.data.streams import LogConfig, LogFlight, LogFormatError, Stream
-from helijax.errors import not_a_file
+from helijax.errors import not_a_file, read_plain_file
 
 # SI value of one logged unit.
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -225,11 +225,7 @@ class Table:
 
 
 def _text(path: str) -> str:
-    problem = not_a_file(path)
-    if problem:
-        raise LogFormatError(f"{path}: {problem}")
-    with open(path, "rb") as fh:
-        data = fh.read()
+    data = read_plain_file(path, LogFormatError)
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as e:

@@ -45,7 +45,7 @@ from helijax.data.trajectory import (
     TrajectoryConfig,
     TrajectoryError,
 )
-from helijax.errors import HelijaxError, not_a_file
+from helijax.errors import HelijaxError, not_a_file, read_plain_file
 
 SMOOTHER_FILE = "smoother.txt"
 CONTROLS_FILE = "controls.txt"
@@ -148,11 +148,7 @@ def _fail(path, line, problem):
 
 
 def _read_bytes(path: str) -> bytes:
-    problem = not_a_file(path)
-    if problem:
-        raise LogFormatError(f"{path}: {problem}")
-    with open(path, "rb") as fh:
-        data = fh.read()
+    data = read_plain_file(path, LogFormatError)
     if not data.strip():
         _fail(path, 1, "empty file (no data rows)")
     return data

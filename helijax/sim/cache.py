@@ -17,10 +17,11 @@ from __future__ import annotations
 import json
 import os
 
-from helijax import outputs, sim
+from helijax import outputs
 from helijax.data import stanford, stanford_writer
 from helijax.data.dataset import Parts, load_dataset, save_dataset
-from helijax.sim.generate import preset_hash
+from helijax.sim.generate import preset_hash, simulate
+from helijax.sim.presets import get_preset
 
 DEFAULT_ROOT = "data"  # cache directory, relative to where helijax runs
 DEFAULT_VEHICLE = "n9"  # the Stanford logs' airframe
@@ -28,7 +29,7 @@ DEFAULT_VEHICLE = "n9"  # the Stanford logs' airframe
 
 def sim_dir(preset_name: str, seed: int, root: str = DEFAULT_ROOT, vehicle: str = DEFAULT_VEHICLE) -> str:
     """Where the simulator's ``preset_name`` with ``seed`` lives: ``ROOT/sim-<preset>[-<vehicle>]-seed<S>-<hash>``."""
-    preset = sim.get_preset(preset_name)
+    preset = get_preset(preset_name)
     tag = preset.name if vehicle == DEFAULT_VEHICLE else f"{preset.name}-{vehicle}"
     return os.path.join(root, f"sim-{tag}-seed{seed}-{preset_hash(preset, vehicle)[:10]}")
 
@@ -61,7 +62,7 @@ def load_or_simulate(preset_name: str, seed: int, data_dir: str | None = None, r
     if os.path.isfile(os.path.join(path, "dataset.json")):
         parts = load_dataset(path)
     else:
-        parts = sim.simulate(sim.get_preset(preset_name), seed, progress=progress, vehicle=vehicle)
+        parts = simulate(get_preset(preset_name), seed, progress=progress, vehicle=vehicle)
         save_dataset(parts, path)
     if via == "parts":
         return parts, path
