@@ -10,6 +10,7 @@ import pytest
 from helijax import evaluation, features, models, runs
 from helijax.configs import DeepConfig, tiny_deep
 from helijax.data import pipeline
+from helijax.errors import HelijaxError
 from helijax.models import deep, linear
 from helijax.training import relu_deep
 
@@ -97,7 +98,7 @@ def test_block_training_moves_only_eta(init):
     np.testing.assert_allclose(moved["base"].coef, init["base"].coef + 1.0)
 
 
-@pytest.mark.parametrize("heads,training", [("six", "joint")])
+@pytest.mark.parametrize("heads,training", [("six", "block"), ("six", "joint")])
 def test_fit_learns_what_quadratic_lag_cannot(prep, base, init, heads, training):
     """A short Adam run fits the non-QL term; block keeps P, Q frozen, joint moves them.
 
@@ -134,5 +135,5 @@ def test_registry_save_load_round_trip(prep, init, tmp_path):
 
 
 def test_config_validation():
-    with pytest.raises(Exception, match="heads"):
+    with pytest.raises(HelijaxError, match="relu-deep heads must be one of shared, six, not 'seven'"):
         DeepConfig(heads="seven").validate()

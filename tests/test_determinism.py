@@ -84,13 +84,20 @@ RESUMABLE = configs.fast_recipe(hidden_units=40, batch_size=64, chunk=20, eval_e
                                 warmup_steps=20)
 
 
-def _fit(prepared, directory, on_chunk=None):
-    ckpt = Checkpoints(directory, {"config": dataclasses.asdict(RESUMABLE)}, max_to_keep=2, resume=True)
+def _fit(prepared, directory, on_chunk=None, recipe=RESUMABLE):
+    ckpt = Checkpoints(directory, {"config": dataclasses.asdict(recipe)}, max_to_keep=2, resume=True)
     try:
-        return relu_net.fit(prepared, RESUMABLE, jax.random.PRNGKey(3), checkpoints=ckpt, progress=False,
+        return relu_net.fit(prepared, recipe, jax.random.PRNGKey(3), checkpoints=ckpt, progress=False,
                             on_chunk=on_chunk)
     finally:
         ckpt.close()
+
+
+def _kill_at(step):
+    def kill(at):
+        if at == step:
+            raise KeyboardInterrupt
+    return kill
 
 
 def test_a_killed_default_fit_resumes_bit_identical(prepared, tmp_path):
@@ -98,16 +105,29 @@ def test_a_killed_default_fit_resumes_bit_identical(prepared, tmp_path):
     steps = whole_report.config.steps
     assert whole_report.choice["budget"]["budget"] == "work" and steps >= 120
 
-    def kill(step):
-        if step == 100:  # between the checkpoints at 80 and 120
-            raise KeyboardInterrupt
-
     with pytest.raises(KeyboardInterrupt):
-        _fit(prepared, tmp_path / "b", on_chunk=kill)
+        _fit(prepared, tmp_path / "b", on_chunk=_kill_at(100))  # between the checkpoints at 80 and 120
     resumed, report = _fit(prepared, tmp_path / "b")
     assert report.resumed_from == 80 and report.choice["budget"] == whole_report.choice["budget"]
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(resumed), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_resumed_wall_clock_fit_replays_its_plan_and_keeps_its_deadline(prepared, tmp_path, monkeypatch):
+    timed = dataclasses.replace(RESUMABLE, budget_s=600.0)
+    with pytest.raises(KeyboardInterrupt):
+        _fit(prepared, tmp_path / "t", on_chunk=_kill_at(60), recipe=timed)
+    saved = json.loads((tmp_path / "t" / "budget-plan.json").read_text())
+    assert saved["budget"] == "time" and saved["deadline_s"] > 0
+    # the resumed run reads its plan (no trial is timed) and its training clock continues from the history: with a
+    # clock that now runs 1000 s a read, the deadline counted from the original start stops it after one chunk
+    slow_clock(monkeypatch)
+    _, report = _fit(prepared, tmp_path / "t", recipe=timed)
+    plan = report.choice["budget"]
+    assert {k: plan[k] for k in saved} == saved
+    resumed = [h for h in report.history if h["step"] > 40]
+    assert resumed[0]["step"] == 60 and resumed[0]["elapsed_s"] >= saved["deadline_s"]
+    assert resumed[0].get("stopped_at_deadline") and plan["deadline_step"] == 60 < plan["steps"]
 
 
 def test_a_blow_up_backs_off_from_the_last_good_state_and_records_it(prepared):

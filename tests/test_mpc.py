@@ -4,6 +4,7 @@ and `helijax mpc` on the tiny task really flies the simulator better than the ze
 import dataclasses
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -224,8 +225,11 @@ def test_mpc_beats_zero_stick_hover_on_the_tiny_task(flown):
         # zero collective drops ~2 m in the second; the controller holds its point to a fraction of that
         assert s["position_rms_m"][0] < 0.3 * zero["position_rms_m"][0], (name, s, zero)
         assert s["position_rms_m"][0] < 0.5, (name, s)
-        assert s["cost"][1] <= s["cost"][0] <= s["cost"][2]  # mean inside its interval
-        assert rows[name]["solve_ms"] > 0
+        # the interval is the Student-t interval of the flights' own costs (which differ between the seeds)
+        per_flight = np.asarray(s["cost_per_flight"])
+        assert len(per_flight) == TINY.seeds and np.ptp(per_flight) > 0
+        assert s["cost"] == pytest.approx(mpc.evaluate.interval(per_flight, body["results"]["confidence"]))
+        assert s["cost"][0] == pytest.approx(per_flight.mean()) and s["cost"][2] > s["cost"][0]
     assert rows["trim-stick"]["tasks"]["hover"]["effort_rms"] == pytest.approx(0.0, abs=1e-6)
     assert rows["trim-stick"]["solve_ms"] is None
     table = (flown / "mpc.md").read_text()
@@ -288,6 +292,7 @@ def test_out_refuses_foreign_directories_and_needs_overwrite(fitted, flown, tmp_
     before = tree_digest(foreign)
     assert main(["mpc", fitted["quadratic-lag"], "--config", "tiny", "--out", str(foreign), "--quiet"]) == 2
     assert "not a helijax output" in capsys.readouterr().err and tree_digest(foreign) == before
+    flown = shutil.copytree(flown, tmp_path / "flown")  # a copy: the module's fixture stays as the others read it
     before = tree_digest(flown)
     assert main(["mpc", fitted["quadratic-lag"], "--config", "tiny", "--out", str(flown), "--quiet"]) == 2
     assert "--overwrite" in capsys.readouterr().err and tree_digest(flown) == before

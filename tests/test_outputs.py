@@ -67,11 +67,14 @@ def test_empty_directory_is_used_and_permissions_follow_the_umask(small_parts, t
     assert stat.S_IMODE(os.stat(target / "parts.npz").st_mode) == 0o644
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes anywhere")
-def test_unwritable_parent_is_refused(small_parts, tmp_path):
+def test_unwritable_parent_is_refused(small_parts, tmp_path, monkeypatch):
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o555)
+    if os.geteuid() == 0:  # root writes anywhere (CI runs as root): let os.access answer as for a user
+        real = os.access
+        monkeypatch.setattr(os, "access", lambda path, mode, **kw: (
+            False if mode & os.W_OK and os.path.realpath(path) == str(locked.resolve()) else real(path, mode, **kw)))
     try:
         with pytest.raises(outputs.OutputError, match="not writable"):
             save_dataset(small_parts, locked / "d")

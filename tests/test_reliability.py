@@ -16,6 +16,7 @@ from helijax import configs, study
 from helijax.cli import main
 from helijax.data import pipeline
 from helijax.data.dataset import save_dataset
+from helijax.outputs import OutputError
 from helijax.training import loop, relu_net
 from helijax.training.checkpoints import Checkpoints
 
@@ -103,7 +104,7 @@ def test_reproduce_refuses_before_any_work(data_dir, tmp_path):
     target = study.report_dir(config, 0, "fast", "data", str(out))
     os.makedirs(target)
     (open(os.path.join(target, "notes.txt"), "w")).write("mine")
-    with pytest.raises(Exception, match="not a helijax output"):
+    with pytest.raises(OutputError, match=r"exists and is not a helijax output \(no .*\); refusing to write a report"):
         study.run_study(config, data_dir=str(data_dir), out_root=str(out), progress=False)
     assert os.listdir(target) == ["notes.txt"]
 

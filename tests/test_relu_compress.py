@@ -11,6 +11,7 @@ import pytest
 
 from helijax import configs, features, fitted
 from helijax.data import pipeline
+from helijax.errors import HelijaxError
 from helijax.fitted import Model
 from helijax.models import relu, relu_compress
 from helijax.mpc import controller
@@ -147,7 +148,7 @@ def test_compressed_model_rolls_out_and_differentiates_under_jit_and_vmap(compre
 
 
 def test_only_relu_net_compresses(prepared, relu_model):
-    with pytest.raises(Exception, match="only relu-net"):
+    with pytest.raises(HelijaxError, match=r"only relu-net can be compressed \(got mlp\)"):
         fitted.compress(dataclasses.replace(relu_model, name="mlp"), prepared)
-    with pytest.raises(Exception, match="ranks"):
+    with pytest.raises(HelijaxError, match=r"relu compression ranks must be positive integers \(got \(0,\)\)"):
         configs.ReluCompressConfig(ranks=(0,)).validate()

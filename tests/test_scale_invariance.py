@@ -1,5 +1,6 @@
 """Units must not matter: the same vehicle with lengths in decimetres (velocities and f_v × 10) gives every
-model's improvement over Linear Accel to within 0.5 percentage points (the tiny set)."""
+model's improvement over Linear Accel to round-off for the closed-form fits, within 0.5 percentage points for the
+trained ones (the tiny set)."""
 
 import dataclasses
 
@@ -39,5 +40,7 @@ def both(toy_parts):
 @pytest.mark.parametrize("name", [m for m in MODELS if m != "linear-accel"])
 def test_improvements_do_not_depend_on_units(both, name):
     base, scaled = both
+    # closed-form fits on unit-RMS columns are exactly scale-free (round-off); trained ones within half a point
+    tol = 1e-3 if name in models.CLOSED_FORM else 0.5
     for comp in ("fv_x", "fv_y", "fv_z", "fw_x", "fw_y", "fw_z"):
-        assert abs(base[name][comp] - scaled[name][comp]) < 0.5, (name, comp, base[name][comp], scaled[name][comp])
+        assert abs(base[name][comp] - scaled[name][comp]) < tol, (name, comp, base[name][comp], scaled[name][comp])

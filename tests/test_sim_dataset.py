@@ -36,7 +36,10 @@ def test_all_19_maneuvers_present_finite_and_in_range(tiny):
     # never on the ground: the skids stay above it (true CG height > skid height)
     assert np.all(-tiny.hidden["true_r"][..., 2] > VehicleParams().skid_height)
     np.testing.assert_allclose(np.diff(tiny.t, axis=1), 0.01, atol=1e-9)
-    assert tiny.meta["preset"] == "tiny" and tiny.meta["seed"] == 0 and tiny.meta["discarded"] >= 0
+    assert tiny.meta["preset"] == "tiny" and tiny.meta["seed"] == 0
+    # a part regenerated in round r was discarded r times (once in each round before it): the count adds up
+    rounds = [int(src.rsplit("/round", 1)[1]) for src in tiny.source]
+    assert tiny.meta["discarded"] == sum(rounds)
     assert tiny.meta["vehicle"] == "n9" and tiny.meta["measurement"] == "smoother"
     assert set(tiny.hidden) >= {"servo", "swash", "flapping", "inflow", "rotor_speed", "gyro_int", "engine_power",
                                 "throttle", "ct_sigma", "true_r", "true_q", "true_v", "true_w", "vision_variance"}

@@ -467,7 +467,7 @@ def plan_budget(heads, data, val_train, val, recipe: ReluRecipe, key, run_key, s
                                                   dataclasses.replace(recipe, hidden_units=affordable[0]), key,
                                                   data.target_std_H, counts=affordable)
         n = affordable[k] if saved is None else n
-        pick_H = table["pick"][affordable.index(n)]
+        pick_H = table["pick"][affordable.index(n)] if saved is None else _recorded_pick(saved, recipe)
     steps = steps_at(n)
     heads, l2_H, lam_H = _planned_heads(relu_budget.truncate(heads, n), table, affordable, n, pick_H, recipe)
     if saved is not None:
@@ -486,6 +486,15 @@ def plan_budget(heads, data, val_train, val, recipe: ReluRecipe, key, run_key, s
             planned_at_s=None if clock is None else float(time.perf_counter() - started),
             deadline_s=None).as_dict()
     return {"recipe": relu_budget.planned_recipe(recipe, n, steps), "heads": heads, "l2": l2_H, "record": record}
+
+
+def _recorded_pick(saved: dict, recipe: ReluRecipe) -> np.ndarray:
+    """``[H]`` index into ``recipe.ridge_lambdas`` of each head's recorded λ (a replay keeps the plan's λ)."""
+    grid = [float(v) for v in recipe.ridge_lambdas]
+    missing = [v for v in saved["lam"] if float(v) not in grid]
+    if missing:
+        raise HelijaxError(f"the recorded plan's ridge λ {missing} are not in this recipe's grid {grid}")
+    return np.asarray([grid.index(float(v)) for v in saved["lam"]])
 
 
 def _check_replayable(saved: dict, counts: tuple) -> None:
