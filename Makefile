@@ -15,6 +15,8 @@ RECIPE ?= fast
 OUT    ?= reports
 # OVERWRITE=1 replaces an earlier report or sweep result of the same run.
 OVERWRITE ?=
+# SET: study-config overrides for reproduce, space-separated PATH=VALUE (helijax reproduce --print-config lists them).
+SET ?=
 # make mpc: RUNS, fitted run directories (default: the MPC models of the make reproduce report of this
 # CONFIG/RECIPE/SEED under OUT); TASK, tasks to fly (default: the full set); REPLAN, solves per second (10 | 50).
 REPORT_RUNS = $(firstword $(wildcard $(OUT)/*-$(CONFIG)-$(RECIPE)-seed$(SEED)/runs))
@@ -45,11 +47,11 @@ lint: ## ruff over the package, experiments and tests
 bench: ## speed/memory and time-to-accuracy benchmarks, JSON + figure under bench/ (RELU_RUN=run: the relu-net to compress and time)
 	$(PY) -m experiments.bench --out bench $(if $(RELU_RUN),--relu-run $(RELU_RUN))
 
-simulate: ## generate the simulator data set (CONFIG=paper|tiny, SEED) into the cache under data/ that reproduce reads
+simulate: ## generate the simulator data set (CONFIG=paper|tiny, SEED) into the cache under data/ (reproduce imports it from there)
 	$(VENV)/bin/helijax simulate --preset $(CONFIG) --seed $(SEED)
 
-reproduce: ## the paper's whole study -> reports/<run>/ (DATA=dir to use imported logs, RECIPE=fast|paper)
-	$(VENV)/bin/helijax reproduce --config $(CONFIG) --seed $(SEED) --recipe $(RECIPE) --out $(OUT) $(if $(DATA),--data $(DATA)) $(if $(OVERWRITE),--overwrite)
+reproduce: ## the paper's whole study -> reports/<run>/ (DATA=dir to use imported logs, RECIPE=fast|paper, SET="path=value ...")
+	$(VENV)/bin/helijax reproduce --config $(CONFIG) --seed $(SEED) --recipe $(RECIPE) --out $(OUT) $(if $(DATA),--data $(DATA)) $(if $(OVERWRITE),--overwrite) $(foreach s,$(SET),--set $(s))
 
 sweep-hidden-units: ## ReLU train/validation RMS against N (paper Fig. 6)
 	$(PY) -m experiments.sweep_hidden_units --config $(CONFIG) --seed $(SEED) --out $(OUT) $(if $(DATA),--data $(DATA)) $(if $(OVERWRITE),--overwrite)

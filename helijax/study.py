@@ -37,6 +37,7 @@ from helijax.data import pipeline
 from helijax.dynamics import F_NAMES
 from helijax.fitted import compress
 from helijax.models import linear, predict_split, relu
+from helijax.overrides import digest as overrides_digest
 from helijax.sim import cache
 from helijax.training import multistep
 from helijax.version import __version__
@@ -176,14 +177,17 @@ class Results:
         return out
 
 
-def report_dir(config: StudyConfig, seed: int, recipe: str, data_label: str, out_root: str) -> str:
-    """``OUT/<data>-<config>-<recipe>-seed<S>``: where one study run is written."""
-    return os.path.join(out_root, f"{data_label}-{config.name}-{recipe}-seed{seed}")
+def report_dir(config: StudyConfig, seed: int, recipe: str, data_label: str, out_root: str,
+               overrides: tuple[str, ...] = ()) -> str:
+    """``OUT/<data>-<config>-<recipe>-seed<S>`` (``-set<hash>`` after it with ``--set`` overrides): where one
+    study run is written."""
+    tag = f"-set{overrides_digest(overrides)}" if overrides else ""
+    return os.path.join(out_root, f"{data_label}-{config.name}-{recipe}-seed{seed}{tag}")
 
 
 def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, data_dir: str | None = None,
               out_root: str = "reports", cache_root: str = cache.DEFAULT_ROOT, progress: bool = True,
-              extensions: bool = True, overwrite: bool = False) -> str:
+              extensions: bool = True, overwrite: bool = False, overrides: tuple[str, ...] = ()) -> str:
     """Run the whole study and write ``OUT/<run>/`` (report.md, metrics.json, figures, runs/); returns that path.
 
     The report directory is checked before any work (an existing report is
@@ -192,7 +196,7 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
     recipe = recipe or config.relu_recipe
     label = os.path.basename(os.path.normpath(data_dir if data_dir else cache.route_dir(
         config.sim_preset, seed, cache_root, config.sim_vehicle, config.sim_via)))
-    run_dir = os.path.abspath(report_dir(config, seed, recipe, label, out_root))
+    run_dir = os.path.abspath(report_dir(config, seed, recipe, label, out_root, overrides))
     outputs.check_target(run_dir, "report", overwrite=overwrite)
     fly_mpc = extensions and data_dir is None and config.sim_vehicle == "n9"  # the plant is the n9 simulator
     stages = Stages(total=(12 if extensions else 9) + fly_mpc)
@@ -237,7 +241,8 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
             figs["mpc"] = str(plots.mpc_trajectories(mpc.figure_data(extra["mpc"], mpc_flights),
                                                      os.path.join(tmp, "mpc.png")))
         run_paths = res.save_runs(os.path.join(tmp, "runs"), {"path": data_path, "sha256": runs.data_hash(data_path)})
-        summary = {"config": dataclasses.asdict(config), "seed": seed, "recipe": dataclasses.asdict(relu_report.config),
+        summary = {"config": dataclasses.asdict(config), "overrides": list(overrides), "seed": seed,
+                   "recipe": dataclasses.asdict(relu_report.config),
                    "relu_choice": relu_report.choice,
                    "data": data_path, "data_meta": parts.meta, "num_parts": parts.num_parts,
                    "split_parts": {k: s.parts.num_parts for k, s in prepared.splits.items()},

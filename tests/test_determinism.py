@@ -64,6 +64,26 @@ def test_a_wall_clock_plan_replays_exactly_on_a_fresh_fit(data_dir, tmp_path, mo
     assert replayed["params_sha256"] == timed["params_sha256"]
 
 
+def test_fit_resume_on_the_command_line_ends_as_the_uninterrupted_fit(data_dir, tmp_path, monkeypatch):
+    args = ("--recipe", "tiny", "--steps", "200", "--checkpoint-every", "50")
+    whole = fit(data_dir, tmp_path / "whole", *args)
+    real, calls = relu_net.advance, itertools.count()
+
+    def dies_in_the_fourth_chunk(*a, **kw):
+        if next(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(relu_net, "advance", dies_in_the_fourth_chunk)
+    argv = ["fit", "relu-net", "--data", str(data_dir), "--out", str(tmp_path / "r"), "--hidden-units", UNITS,
+            "--quiet", *args]
+    assert main(argv) == 130 and not (tmp_path / "r" / "model.json").exists()
+    monkeypatch.undo()
+    assert main([*argv, "--resume"]) == 0
+    resumed = json.loads((tmp_path / "r" / "model.json").read_text())
+    assert resumed["fit"]["resumed_from"] == 150 and resumed["params_sha256"] == whole["params_sha256"]
+
+
 def test_plan_refuses_a_run_without_one(data_dir, tmp_path, capsys):
     fit(data_dir, tmp_path / "fixed", "--steps", "100")  # steps given: no plan recorded
     capsys.readouterr()

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from helijax import configs, report, runs, study, sweeps
+from helijax.cli import main
 from helijax.data import dataset
 
 CI = configs.tiny()
@@ -26,8 +27,11 @@ def run_dir(tmp_path_factory, toy_dir):
     return study.run_study(CI, seed=0, recipe="fast", data_dir=toy_dir, out_root=str(out), progress=False)
 
 
-def test_a_second_run_writes_byte_identical_metrics(run_dir, tmp_path, toy_dir):
-    again = study.run_study(CI, seed=0, recipe="fast", data_dir=toy_dir, out_root=str(tmp_path), progress=False)
+def test_helijax_reproduce_writes_byte_identical_metrics(run_dir, tmp_path, toy_dir):
+    """A second run of the same study, from the command line: the same metrics.json, byte for byte."""
+    assert main(["reproduce", "--config", "tiny", "--recipe", "fast", "--data", toy_dir, "--out", str(tmp_path),
+                 "--quiet"]) == 0
+    again = study.report_dir(CI, 0, "fast", os.path.basename(toy_dir), str(tmp_path))
     first = open(os.path.join(run_dir, "metrics.json"), "rb").read()
     assert open(os.path.join(again, "metrics.json"), "rb").read() == first
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import shutil
 import sys
@@ -20,7 +21,7 @@ import time
 
 import jax
 
-from helijax import configs, evaluation, models, outputs, runs, training
+from helijax import configs, evaluation, models, outputs, overrides, runs, training
 from helijax.commands.common import nonnegative_float, nonnegative_int, positive_float, positive_int, prepare_data
 from helijax.errors import HelijaxError
 from helijax.training import relu_budget
@@ -108,8 +109,9 @@ def register(sub):
     p = sub.add_parser("fit", help="fit a model to a data set",
                        description="Fit MODEL to a helijax dataset and save it as a loadable run.")
     p.add_argument("model", metavar="MODEL", help=f"one of: {', '.join(models.MODEL_NAMES)}")
-    p.add_argument("--data", required=True, help="dataset directory (helijax format)")
-    p.add_argument("--out", required=True, help="run directory to write (new, empty, or a run with --overwrite)")
+    p.add_argument("--data", help="dataset directory (helijax format; required unless --print-config)")
+    p.add_argument("--out", help="run directory to write (new, empty, or a run with --overwrite; required unless "
+                   "--print-config)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run at --out")
     p.add_argument("--resume", action="store_true", help="continue the run checkpointed in OUT/checkpoints")
     proto = configs.PROTOCOL
@@ -119,6 +121,11 @@ def register(sub):
                    help=f"window horizon H, s (default {proto.horizon_s:g}, the paper's)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the split by part, and of fitting")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="override one field of the model's config after the flags, e.g. --set learning_rate=1e-3 "
+                        "or --set multistep.steps=200 for relu-net-ms (repeatable; --print-config lists them)")
+    p.add_argument("--print-config", action="store_true", help="print the model's config (flags and --set applied) "
+                   "as JSON and exit")
     group = p.add_argument_group("model options (each names the models it applies to)")
     for flag, (dest, kwargs, applies, _) in OPTIONS.items():
         kwargs = dict(kwargs, help=f"{', '.join(applies)}: {kwargs['help']}")
@@ -254,7 +261,13 @@ def validation_scores(name: str, params, prepared) -> dict | None:
 
 
 def run(args):
-    config = config_from_args(args.model, args)
+    config = overrides.apply(config_from_args(args.model, args), args.overrides)
+    if args.print_config:
+        print(json.dumps(overrides.tree(config), indent=1))
+        return 0
+    missing = [flag for flag in ("--data", "--out") if getattr(args, flag[2:]) is None]
+    if missing:
+        raise HelijaxError(f"fit needs {' and '.join(missing)}")
     plan = None if args.relu_plan is None else relu_budget.plan_of_run(args.relu_plan)
     existed = os.path.isdir(args.out)
     workdir, staged = _workdir(args)

@@ -1,8 +1,9 @@
 """`helijax reproduce`: the paper's whole study on the simulator (or on --data), written to a report."""
 
 import dataclasses
+import json
 
-from helijax import configs, study
+from helijax import configs, overrides, study
 from helijax.commands.common import nonnegative_int
 from helijax.data import pipeline
 from helijax.data.dataset import load_dataset
@@ -25,6 +26,12 @@ def register(sub):
     p.add_argument("--cache", default=cache.DEFAULT_ROOT, help="where simulated data sets are cached")
     p.add_argument("--paper-only", action="store_true", help="skip the beyond-the-paper models and rollouts")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="override one setting of the study config, e.g. --set mpc.seeds=2 --set fig6_steps=100 "
+                        "(repeatable; --print-config lists them); recorded in study.json, hashed into the "
+                        "report's name")
+    p.add_argument("--print-config", action="store_true", help="print the study config (after --set) as JSON "
+                   "and exit")
     p.set_defaults(run=run)
 
 
@@ -40,12 +47,15 @@ def check_split(data_dir: str, num_parts: int, seed: int, sizes) -> None:
 
 
 def run(args):
-    config = configs.get(args.config)
+    config = overrides.apply(configs.get(args.config), args.overrides)
+    if args.print_config:
+        print(json.dumps(overrides.tree(config), indent=1))
+        return 0
     if args.data:
         check_split(args.data, load_dataset(args.data).num_parts, args.seed, config.protocol.split)
     if args.vehicle:
         config = dataclasses.replace(config, sim_vehicle=args.vehicle)
     study.run_study(config, seed=args.seed, recipe=args.recipe, data_dir=args.data,
                     out_root=args.out, cache_root=args.cache, progress=not args.quiet,
-                    extensions=not args.paper_only, overwrite=args.overwrite)
+                    extensions=not args.paper_only, overwrite=args.overwrite, overrides=tuple(args.overrides))
     return 0
