@@ -84,6 +84,16 @@ def test_fit_resume_on_the_command_line_ends_as_the_uninterrupted_fit(data_dir, 
     assert resumed["fit"]["resumed_from"] == 150 and resumed["params_sha256"] == whole["params_sha256"]
 
 
+def test_a_default_fit_that_fails_before_its_first_checkpoint_leaves_nothing(data_dir, tmp_path, capsys):
+    """Its plan is written beside the checkpoints before the first step; the failed run is still removed whole."""
+    out = tmp_path / "r"
+    rc = main(["fit", "relu-net", "--data", str(data_dir), "--out", str(out), "--hidden-units", UNITS, "--quiet",
+               "--learning-rate", "1e6", "--set", "retries=0"])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert rc == 2 and ("blew up" in err or "diverged" in err) and "--recipe fast" not in err, err
+    assert not out.exists()
+
+
 def test_plan_refuses_a_run_without_one(data_dir, tmp_path, capsys):
     fit(data_dir, tmp_path / "fixed", "--steps", "100")  # steps given: no plan recorded
     capsys.readouterr()

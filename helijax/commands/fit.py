@@ -196,10 +196,11 @@ def _workdir(args) -> tuple[str, str | None]:
 
 
 def _holds_no_step(workdir: str) -> bool:
-    """True when a run directory this fit created holds nothing but the checkpoint manager's own ``run.json``."""
+    """True when a run directory this fit created holds nothing but the checkpoint manager's own ``run.json``
+    (and relu-net's plan, written before the first step)."""
     ckpt = os.path.join(workdir, "checkpoints")
     return set(os.listdir(workdir)) <= {"checkpoints"} and (not os.path.isdir(ckpt) or
-                                                           set(os.listdir(ckpt)) <= {"run.json"})
+                                                           set(os.listdir(ckpt)) <= {"run.json", relu_budget.PLAN_JSON})
 
 
 def _warnings(prepared, config=None) -> list[str]:
