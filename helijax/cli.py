@@ -12,6 +12,8 @@ import os
 import sys
 import warnings
 
+import jax
+
 from helijax.errors import HelijaxError
 from helijax.version import __version__
 
@@ -48,12 +50,33 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
               file=sys.stderr if file is None else file)
 
 
+def enable_compilation_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache for the command line; ``-> its directory`` (None: off).
+
+    A second run of the same program then loads its compiled steps instead of
+    compiling them again (a cached executable is the compiled one: results are
+    unchanged). ``$XDG_CACHE_HOME/helijax/jax-compilation`` (``~/.cache/…``) unless
+    JAX_COMPILATION_CACHE_DIR or an earlier setting names one;
+    ``HELIJAX_COMPILATION_CACHE=0`` turns it off.
+    """
+    if os.environ.get("HELIJAX_COMPILATION_CACHE", "1") == "0":
+        return None
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = os.path.join(root, "helijax", "jax-compilation")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # the many small steps add up
+    return path
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "run", None):
         parser.print_help()
         return 0
+    enable_compilation_cache()
     try:
         with warnings.catch_warnings():  # restores the global hook after an in-process call
             warnings.showwarning = _one_line_warning
