@@ -17,10 +17,10 @@ OUT    ?= reports
 OVERWRITE ?=
 # SET: study-config overrides for reproduce, space-separated PATH=VALUE (helijax reproduce --print-config lists them).
 SET ?=
-# make mpc: RUNS, fitted run directories (default: the MPC models of the make reproduce report of this
+# make mpc: RUNS, fitted run directories (default: Linear Accel, Quadratic Lag and every trained model of the make reproduce report of this
 # CONFIG/RECIPE/SEED under OUT); TASK, tasks to fly (default: the full set); REPLAN, solves per second (10 | 50).
 REPORT_RUNS = $(firstword $(wildcard $(OUT)/*-$(CONFIG)-$(RECIPE)-seed$(SEED)/runs))
-RUNS ?= $(if $(REPORT_RUNS),$(addprefix $(REPORT_RUNS)/,linear-accel quadratic-lag relu-net relu-deep))
+RUNS ?= $(if $(REPORT_RUNS),$(addprefix $(REPORT_RUNS)/,linear-accel quadratic-lag relu-net relu-net-ms relu-deep relu-deep-multistep mlp))
 TASK ?=
 REPLAN ?=
 # make bench: RELU_RUN, a fitted relu-net run to compress and time (default: the make reproduce report's, if any;
