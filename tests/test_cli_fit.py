@@ -98,6 +98,31 @@ def test_unknown_model_is_one_line_error(data_dir, tmp_path, capsys):
     assert "unknown model 'linear-nope'" in err and "quadratic-lag" in err
 
 
+def test_evaluate_no_rollouts_scores_one_step_only_and_the_same(runs, data_dir, tmp_path):
+    with_rollouts, without = tmp_path / "with", tmp_path / "without"
+    argv = ["evaluate", str(runs["linear-lag"]), "--data", str(data_dir), "--rollout-seconds", "1", "--out"]
+    assert main([*argv, str(with_rollouts)]) == 0 and main([*argv, str(without), "--no-rollouts"]) == 0
+    a = json.loads((with_rollouts / "metrics.json").read_text())["linear-lag"]
+    b = json.loads((without / "metrics.json").read_text())["linear-lag"]
+    assert a["rollout"]["num_rollouts"] > 0 and b.get("rollout") is None
+    assert b["rms"] == a["rms"]  # the one-step scores do not depend on the free runs
+    assert "@0.5 s" not in (without / "metrics.md").read_text()
+
+
+def test_fit_relu_net_ms_end_to_end_keeps_its_base_and_never_ends_worse(data_dir, tmp_path):
+    tiny = ["--data", str(data_dir), "--recipe", "tiny", "--hidden-units", "8", "--steps", "100", "--quiet"]
+    assert main(["fit", "relu-net-ms", "--out", str(tmp_path / "ms"), *tiny, "--ms-curriculum", "5", "--ms-steps",
+                 "10", "--ms-batch-size", "4"]) == 0
+    assert main(["fit", "relu-net", "--out", str(tmp_path / "one"), *tiny]) == 0
+    meta = json.loads((tmp_path / "ms" / "model.json").read_text())
+    assert meta["model"] == "relu-net-ms" and meta["config"]["multistep"]["curriculum"] == [5]
+    # the fine-tune's validation score is relative to its one-step start (1), which is kept unless beaten
+    assert meta["fit"]["best_val"][0] <= 1.0
+    _, tuned, _ = run_files.load_run(tmp_path / "ms")
+    _, plain, _ = run_files.load_run(tmp_path / "one")
+    np.testing.assert_array_equal(np.asarray(tuned["base"].coef), np.asarray(plain["base"].coef))  # only η moves
+
+
 def test_missing_run_is_one_line_error(data_dir, tmp_path, capsys):
     assert "no such run directory" in _error(["evaluate", str(tmp_path / "none"), "--data", str(data_dir)], capsys)
     (tmp_path / "empty").mkdir()
