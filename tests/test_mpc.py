@@ -301,6 +301,25 @@ def test_out_refuses_foreign_directories_and_needs_overwrite(fitted, flown, tmp_
     assert list(json.loads((flown / "mpc.json").read_text())["results"]["rows"])[-1] == "quadratic-lag"
 
 
+def test_mpc_flies_an_mlp_and_an_uncompressed_relu_net_with_the_seeds_asked(fitted, tmp_path):
+    data = os.path.join(os.path.dirname(fitted["linear-accel"]), "data")
+    mlp, relu_run = tmp_path / "mlp", tmp_path / "relu"
+    assert main(["fit", "mlp", "--data", data, "--out", str(mlp), "--mlp-hidden", "16,16", "--mlp-steps", "200",
+                 "--quiet"]) == 0
+    assert main(["fit", "relu-net", "--data", data, "--out", str(relu_run), "--recipe", "tiny", "--hidden-units",
+                 "8", "--steps", "100", "--quiet"]) == 0
+    out = tmp_path / "mpc"
+    assert main(["mpc", str(mlp), str(relu_run), "--config", "tiny", "--seeds", "3", "--relu-uncompressed",
+                 "--no-ideal", "--out", str(out), "--quiet"]) == 0
+    body = json.loads((out / "mpc.json").read_text())
+    rows = body["results"]["rows"]
+    assert {"mlp", "relu-net"} <= set(rows) and mpc.IDEAL not in rows and body["config"]["seeds"] == 3 != TINY.seeds
+    for name in ("mlp", "relu-net"):
+        hover = rows[name]["tasks"]["hover"]
+        assert hover["flights"] == 3 and len(hover["cost_per_flight"]) == 3 and np.isfinite(hover["cost"][0]), name
+    assert body["config"]["relu_compressed"] is False
+
+
 def test_unknown_task_is_one_line_error(fitted, capsys):
     assert main(["mpc", fitted["linear-accel"], "--config", "tiny", "--task", "barrel-roll"]) == 2
     assert "unknown MPC task 'barrel-roll'" in capsys.readouterr().err
