@@ -387,9 +387,9 @@ def fit(prepared, recipe: ReluRecipe, key, *, checkpoints=None, progress=True, m
     if mesh is not None:
         parallel.check_batch(mesh, recipe.batch_size)
         data = parallel.replicate(mesh, data)
-    # bf16 on a backend without bf16 matmuls: fp32 (a capability, found before any plan; never a timing)
-    probe = relu_budget.truncate(heads, relu_budget.unit_grid(recipe.hidden_units)[-1]) if recipe.planned else heads
-    recipe = runnable_recipe(recipe, init_state(probe, recipe), data, key_run, mesh)
+    if recipe.matmul_dtype != "float32":  # a backend without bf16 matmuls: fp32 (a capability, never a timing)
+        probe = relu_budget.truncate(heads, relu_budget.unit_grid(recipe.hidden_units)[-1]) if recipe.planned else heads
+        recipe = runnable_recipe(recipe, init_state(probe, recipe), data, key_run, mesh)
     l2_H, record = None, None
     if recipe.planned:
         planned = plan_budget(heads, data, val_train, val, recipe, jax.random.fold_in(key_init, 2), key_run, started,
