@@ -89,7 +89,35 @@ RELU_RECIPES = ("paper", "fast", "tiny")
 MATMUL_DTYPES = ("float32", "bfloat16")
 # Closed-form bases relu-net's residual may start from, chosen per component on validation ("auto").
 BASE_CANDIDATES = ("quadratic-lag", "linear-lag", "linear-lag-states")
-RELU_BASES = ("quadratic-lag", "auto")
+# "quadratic-lag": the paper's | "auto": per component, for the free run as well as one step ahead
+# (helijax.models.base_choice) | "auto-one-step": per component, one step ahead alone (the ablation)
+RELU_BASES = ("quadratic-lag", "auto", "auto-one-step")
+
+
+@dataclasses.dataclass(frozen=True)
+class BaseChoice:
+    """How ``--base auto`` chooses relu-net's base per component (:mod:`helijax.models.base_choice`)."""
+
+    # α: std of the i.i.d. noise on every v, ω entry of the window, as a fraction of that channel's std over the
+    # training samples, under which designs linear in the state are also fitted (0, the plain fit, is always one)
+    state_noise: tuple[float, ...] = (0.01, 0.03, 0.1)
+    horizons_s: tuple[float, ...] = (0.5, 1.0)  # s, free-run horizons of the validation score
+    start_stride_s: float = 2.5  # s between validation rollout starts in a part
+    # w of the score: w · one-step log ratio + (1 − w) · free-run log ratio. 0.25 chosen on validation (paper preset,
+    # issue 33): at 0.5 relu-net's validation ω error at 0.5 s stayed 1.5× the MLP's (0.45 against 0.30 rad/s)
+    one_step_weight: float = 0.25
+    passes: int = 2  # coordinate-descent sweeps over the six components (stops early when none changes)
+
+    def validate(self) -> "BaseChoice":
+        if any(not (math.isfinite(a) and a > 0) for a in self.state_noise):
+            raise HelijaxError(f"base choice state noise must be positive fractions (got {self.state_noise})")
+        if not self.horizons_s or any(not (math.isfinite(h) and h > 0) for h in self.horizons_s):
+            raise HelijaxError(f"base choice horizons must be positive seconds (got {self.horizons_s})")
+        _positive_finite("base choice start stride (s)", self.start_stride_s)
+        if not 0.0 <= self.one_step_weight <= 1.0:
+            raise HelijaxError(f"base choice one-step weight must lie in [0, 1] (got {self.one_step_weight})")
+        _positive_ints(self, ("passes",))
+        return self
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,9 +152,14 @@ class ReluRecipe:
     # | "float32". Always this setting, never a timing; a backend that cannot run bf16 matmuls at all
     # falls back to float32 with a warning.
     matmul_dtype: str = "float32"
-    # The frozen base of Eq. 6: "quadratic-lag" (the paper's P, Q) | "auto": per component, the
-    # closed-form model of BASE_CANDIDATES with the lowest validation RMS (beyond the paper).
+    # The frozen base of Eq. 6: "quadratic-lag" (the paper's P, Q) | "auto": per component, the closed-form
+    # model of BASE_CANDIDATES, plain or fitted under state noise, with the best validation score one step
+    # ahead and in free runs | "auto-one-step": per component, the lowest one-step validation RMS (beyond the paper).
     base: str = "quadratic-lag"
+    base_choice: BaseChoice = BaseChoice()  # what "auto" scores and tries
+    # Each head trains on windows with the state noise its component's base was fitted under (its target still
+    # f̃: the base's share moves with the noise), so the heads cannot win back the differencing the base gave up
+    head_state_noise: bool = False
     # What η reads: "window" the whole p_t (Eq. 7) | "current" only x_t, y_t (the no-history ablation)
     net_inputs: str = "window"
     # The output layer w, b at the start of training: "zero" (the untrained model is its base,
@@ -166,6 +199,7 @@ class ReluRecipe:
         """Raise :class:`HelijaxError` on values a user could mistype."""
         _choice("optimizer", self.optimizer, ("momentum", "adam"))
         _choice("base", self.base, RELU_BASES)
+        self.base_choice.validate()
         _choice("net inputs", self.net_inputs, ("window", "current"))
         _choice("schedule", self.schedule, ("halve", "cosine"))
         _choice("matmul dtype", self.matmul_dtype, MATMUL_DTYPES)
@@ -240,9 +274,9 @@ def fast_recipe(**overrides) -> ReluRecipe:
     bfloat16`` is faster where the CPU has bf16 units)."""
     base = ReluRecipe(name="fast", steps=5_000, batch_size=400, optimizer="adam", learning_rate=2e-3,
                       schedule="cosine", warmup_steps=500, standardise=True, unit_gain=True, eval_every=500,
-                      chunk=100, checkpoint_every=1_000, matmul_dtype="float32", base="auto", output_init="ridge",
-                      ridge_rows=8192, val_rows=8192, patience=5, work_budget=FAST_WORK_BUDGET, max_epochs=15.0,
-                      retries=3)
+                      chunk=100, checkpoint_every=1_000, matmul_dtype="float32", base="auto-one-step",
+                      output_init="ridge", ridge_rows=8192, val_rows=8192, patience=5, work_budget=FAST_WORK_BUDGET,
+                      max_epochs=15.0, retries=3)
     return dataclasses.replace(base, **overrides)
 
 
@@ -441,14 +475,16 @@ def tiny_mlp(**overrides) -> MLPConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Envelope:
-    """States a rollout may reach before it is stopped and counted as diverged.
+    """States a rollout may reach before it is stopped and counted as diverged: ``|v| ≤ max_speed``, ``|ω| ≤ max_rate``.
 
-    Generous for an aerobatic model helicopter: the Stanford logs stay well
-    inside 40 m/s and 10 rad/s, so a rollout outside has blown up, not flown.
+    A rollout's envelope normally comes from its data (:func:`helijax.rollout.data_envelope`): a
+    multiple of the training split's largest |v| and |ω|, so a vehicle that flies at 80 m/s is
+    scored like one that flies at 15. The old fixed envelope (60 m/s, 20 rad/s) is
+    ``Envelope(60.0, 20.0)``.
     """
 
-    max_speed: float = 60.0  # m/s, |v| (body frame)
-    max_rate: float = 20.0  # rad/s, |ω| (body frame)
+    max_speed: float  # m/s, |v| (body frame)
+    max_rate: float  # rad/s, |ω| (body frame)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -461,7 +497,20 @@ class RolloutConfig:
     # s; Abbeel et al. 2005; Mohajerin & Waslander 2019 (1.9 s); temporal-convolution quadrotor work (0.9 s)
     report_horizons_s: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0)
     curve_every_s: float = 0.1  # s, resolution of the error-against-horizon curve
-    envelope: Envelope = Envelope()
+    # Where a rollout counts as diverged. None: from the data, envelope_multiple × the training split's
+    # largest |v| and |ω|, and at least envelope_margin above them (helijax.rollout.data_envelope);
+    # an Envelope: that one, fixed.
+    envelope: Envelope | None = None
+    envelope_multiple: float = 2.0
+    envelope_margin: tuple[float, float] = (5.0, 2.0)  # m/s, rad/s
+
+    def validate(self) -> "RolloutConfig":
+        if not (math.isfinite(self.envelope_multiple) and self.envelope_multiple >= 1.0):
+            raise HelijaxError(f"rollout envelope multiple must be a finite number ≥ 1 (got {self.envelope_multiple})")
+        if len(self.envelope_margin) != 2 or not all(math.isfinite(m) and m >= 0 for m in self.envelope_margin):
+            raise HelijaxError(f"rollout envelope margin must be two finite numbers ≥ 0, m/s and rad/s "
+                               f"(got {self.envelope_margin})")
+        return self
 
 
 ROLLOUT = RolloutConfig()  # the default rollout evaluation

@@ -328,7 +328,9 @@ def rollout_metrics(result: rollout.Rollout, maneuver_names, config: RolloutConf
 
 
 def evaluate_rollouts(fitted: dict, split, maneuver_names, config: RolloutConfig = ROLLOUT) -> dict:
-    """``{name: rollout_metrics}`` for ``fitted`` = ``{name: (predict_window_fn, params)}``, and the wall times."""
+    """``{name: rollout_metrics}`` for ``fitted`` = ``{name: (predict_window_fn, params)}``, and the wall times.
+
+    ``config``'s envelope must be resolved (:func:`helijax.rollout.with_envelope`)."""
     out, wall, t0 = {}, {}, time.perf_counter()
     for name, (fn, params) in fitted.items():
         result = rollout.rollout_parts(fn, params, split, config)
@@ -338,7 +340,9 @@ def evaluate_rollouts(fitted: dict, split, maneuver_names, config: RolloutConfig
 
 
 def evaluate_model_rollouts(spec, params, prepared, split_name: str = "test", config: RolloutConfig = ROLLOUT) -> dict:
-    """:func:`rollout_metrics` of a registry model's rollouts on ``prepared.splits[split_name]``."""
+    """:func:`rollout_metrics` of a registry model's rollouts on ``prepared.splits[split_name]`` (the envelope, where
+    ``config`` names none, from ``prepared``'s training split)."""
+    config = rollout.with_envelope(config, prepared.splits["train"])
     result = rollout.rollout_parts(spec.predict_window, params, prepared.splits[split_name], config)
     return rollout_metrics(result, prepared.maneuver_names, config)
 

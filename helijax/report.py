@@ -53,6 +53,25 @@ def headline(metrics: dict, paper: dict) -> list[str]:
     return out
 
 
+def relu_against_mlp(metrics: dict) -> list[str]:
+    """The headline's second table: the relu-net variant with the lowest 2 s attitude error beside the MLP."""
+    def h(m, at):
+        return ((metrics.get(m) or {}).get("rollout") or {}).get("horizons", {}).get(at)
+
+    variants = [m for m in metrics if m.startswith("relu-net") and h(m, GOAL_HORIZON)]
+    if not variants or "mlp" not in metrics or not h("mlp", GOAL_HORIZON):
+        return []
+    best = min(variants, key=lambda m: h(m, GOAL_HORIZON)["attitude"])
+    out = ["", f"The best relu-net variant in a free run (lowest {GOAL_HORIZON} s attitude error) beside the MLP:", "",
+           f"| model | one-step RMS overall | @{GOAL_HORIZON} s: pos [m] / v [m/s] / att [°] | ω @0.5 s [rad/s] |",
+           "|---|---:|---:|---:|"]
+    for m in (best, "mlp"):
+        b, w = h(m, GOAL_HORIZON), h(m, "0.5")
+        out.append(f"| {title(m)} | {_f(metrics[m]['rms']['overall'], 3)} | {_f(b['position'])} / {_f(b['v'])} / "
+                   f"{_f(b['attitude'], 1)} | {_f(None if w is None else w['w'])} |")
+    return out
+
+
 def _horizons(metrics: dict) -> list[str]:
     rolled = [e["rollout"] for e in metrics.values() if "rollout" in e]
     return list(rolled[0]["horizons"]) if rolled else []
@@ -268,13 +287,39 @@ def base_lines(metrics: dict, base: dict | None) -> list[str]:
     if not base:
         return []
     comps = ", ".join(f"{c} {m}" for c, m in base["components"].items())
-    out = [f"- relu-net's frozen base (Eq. 6), chosen per component on validation: {comps}."]
+    choice = base.get("choice")
+    rule = base.get("rule")
+    out = ([f"- relu-net's frozen base (Eq. 6), chosen per component on validation"
+            f"{f' by {rule}' if rule else ''}: {comps}."] if not choice else base_choice_lines(choice))
     for m in base["members"]:
         roll = metrics.get(m, {}).get("rollout")
         if roll and roll["divergence"]["fraction"] > DIVERGING:
             out.append(f"- **Flag:** {title(m)} is part of the base (it wins one-step on validation) but "
                        f"{roll['divergence']['count']} of its {roll['num_rollouts']} own rollouts leave the envelope; "
                        "relu-net's rollouts above show whether the net inherits that.")
+    return out
+
+
+def base_choice_lines(choice: dict) -> list[str]:
+    """``--base auto``: per component, the base it got and the two validation scores that chose it."""
+    ref = choice["one_step_choice"]
+    out = ["relu-net's frozen base (Eq. 6), chosen per component on validation one step ahead *and* in free runs "
+           "(`helijax.models.base_choice`): state noise α is the std of the noise on every v, ω of the window, as a "
+           "fraction of that channel's std, that the fit expects (0: plain least squares).", "",
+           "| component | base | α | one-step val RMS | the one-step choice | its one-step val RMS |",
+           "|---|---|---:|---:|---|---:|"]
+    for c, name in enumerate(F_NAMES):
+        out.append(f"| {name} | {choice['components'][c]} | {choice['state_noise'][c]:g} | "
+                   f"{_f(choice['val_rms'][c], 3)} | {ref['components'][c]} | {_f(ref['val_rms'][c], 3)} |")
+    hs = list(choice["val_free_run"]["attitude"])
+    out += ["", "| the base alone, validation free run | " + " | ".join(f"@{h} s: pos [m] / v [m/s] / att [°] / "
+                                                                      f"ω [rad/s]" for h in hs) + " |",
+            "|---|" + "---:|" * len(hs)]
+    for label, fr in (("chosen", choice["val_free_run"]), ("one-step choice", ref["val_free_run"])):
+        out.append(f"| {label} | " + " | ".join(f"{_f(fr['position'][h])} / {_f(fr['v'][h])} / "
+                                                f"{_f(fr['attitude'][h], 1)} / {_f(fr['w'][h])}" for h in hs) + " |")
+    out += ["", f"Score J of the chosen base against the one-step choice (0): {choice['score']:.3f} (weighted mean "
+            "log ratio of one-step and free-run errors; lower is better).", ""]
     return out
 
 
@@ -285,8 +330,19 @@ def _scoreboard_section(metrics: dict) -> list[str]:
             "One step: the paper's score (Eq. 2), overall RMS and the mean per-component improvement over Linear "
             "Accel, on all six components and on f_v alone (f_ω is mostly numerical differentiation of the window's "
             "ω). Free run: Eq. 1 integrated with the model's own f from a logged start and window, logged controls; "
-            "RMS error h seconds in, over the rollouts still inside the envelope.", "",
+            "RMS error h seconds in, over the rollouts still inside the envelope.", *envelope_words(metrics), "",
             *scoreboard(metrics), "", *rollout_goal(metrics), ""]
+
+
+def envelope_words(metrics: dict) -> list[str]:
+    """The rollouts' envelope in one sentence (from the data: the run's training split)."""
+    env = next((e["rollout"]["divergence"].get("envelope") for e in metrics.values() if "rollout" in e), None)
+    if not env:
+        return []
+    return [f"A rollout has left the envelope (and is stopped there) once |v| > {_f(env['max_speed'], 1)} m/s or "
+            f"|ω| > {_f(env['max_rate'], 1)} rad/s: unless the config fixes it, a multiple "
+            "(`rollout.envelope_multiple`, 2 by default) of the training split's largest |v| and |ω| "
+            "(`helijax.rollout.data_envelope`)."]
 
 
 def fine_tune_lines(summary: dict) -> list[str]:
@@ -336,6 +392,7 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
         "## Headline (test split)",
         "",
         *headline(metrics, paper),
+        *relu_against_mlp(metrics),
         "",
         *_scoreboard_section(metrics),
         *ordering(metrics),

@@ -16,6 +16,8 @@ by simulating it, so here every model is also rolled out on its own predictions
 * a rollout whose state leaves the :class:`~helijax.configs.Envelope` (or turns
   non-finite) is stopped there: its state is frozen, it is counted as diverged,
   and it drops out of the RMS at every later horizon. No NaN reaches a table.
+  The envelope comes from the data (:func:`data_envelope`, resolved by
+  :func:`with_envelope` from the training split), so any vehicle gets scores.
 
 Starts: t0 = K in every part, then every ``start_stride_s`` while a whole
 ``horizon_s`` still fits (default 2 s apart, so 10 s parts at 50 Hz give 4
@@ -38,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from helijax import dynamics, features
-from helijax.configs import ROLLOUT, Envelope, RolloutConfig
+from helijax.configs import Envelope, RolloutConfig
 from helijax.errors import HelijaxError
 from helijax.models import stepping
 
@@ -62,18 +64,41 @@ def _logged_states(parts, starts_Rx2, num_steps: int) -> np.ndarray:
     return parts.states()[starts_Rx2[:, :1], t_RxS]
 
 
-def rollout_inputs(split, starts_Rx2, num_steps: int):
-    """Logged initial state, initial window and future control features of each rollout.
+rollout_inputs = stepping.logged_inputs  # (s0, win0, y_next, true) of each start: the one home is models.stepping
 
-    Returns ``(s0 [R, 13], win0 [R, W, F], y_next [R, S, Y], true [R, S + 1, 13])``;
-    ``y_next[:, n]`` is the control row of sample ``t0 + n + 1``.
+
+def data_envelope(train_split, multiple: float = 2.0, margin=(5.0, 2.0)) -> Envelope:
+    """``multiple`` × the training split's largest |v| and |ω|, and at least ``margin`` (m/s, rad/s) above them.
+
+    Past that a rollout has blown up rather than flown: the vehicle never did so
+    in the data it was fitted on (the paper preset: 19.1 m/s and 13.8 rad/s, so
+    38.3 m/s and 27.6 rad/s). The margin keeps a hover-only log's envelope from
+    shrinking to its own noise.
     """
-    true = _logged_states(split.parts, starts_Rx2, num_steps)
-    xy = np.asarray(split.xy)
-    win0 = np.asarray(features.window(xy, starts_Rx2, split.num_lags))
-    t_RxS = starts_Rx2[:, 1:2] + 1 + np.arange(num_steps)[None]
-    y_next = xy[starts_Rx2[:, :1], t_RxS, features.X_SIZE:]
-    return jnp.asarray(true[:, 0]), jnp.asarray(win0), jnp.asarray(y_next), true
+    vw = np.asarray(train_split.xy)[np.asarray(train_split.parts.valid_mask())][:, :6]
+    if vw.shape[0] == 0 or not np.all(np.isfinite(vw)):
+        raise HelijaxError("the training split has no finite samples to set the rollout envelope from")
+    top_v = float(np.max(np.linalg.norm(vw[:, :3], axis=1)))
+    top_w = float(np.max(np.linalg.norm(vw[:, 3:6], axis=1)))
+    return Envelope(max_speed=round(max(multiple * top_v, top_v + margin[0]), 4),
+                    max_rate=round(max(multiple * top_w, top_w + margin[1]), 4))
+
+
+def with_envelope(config: RolloutConfig, train_split) -> RolloutConfig:
+    """``config`` with its envelope fixed: its own where it names one, else :func:`data_envelope` of ``train_split``."""
+    if config.envelope is not None:
+        return config
+    config.validate()
+    return dataclasses.replace(config, envelope=data_envelope(train_split, config.envelope_multiple,
+                                                              config.envelope_margin))
+
+
+def envelope_of(config: RolloutConfig) -> Envelope:
+    """The envelope of a resolved config (:func:`with_envelope`); an unresolved one is a programming error."""
+    if config.envelope is None:
+        raise HelijaxError("the rollout envelope comes from the training data: resolve the config with "
+                           "helijax.rollout.with_envelope(config, prepared.splits['train']) first")
+    return config.envelope
 
 
 def inside(s, envelope: Envelope):
@@ -102,7 +127,7 @@ def _one_rollout(predict_window_fn, params, s0, win0, y_next_SxY, dt, envelope):
 
 
 @functools.partial(jax.jit, static_argnames=("predict_window_fn", "envelope"))
-def run_rollouts(predict_window_fn, params, s0_R, win0_R, y_next_RxSxY, dt, envelope: Envelope = ROLLOUT.envelope):
+def run_rollouts(predict_window_fn, params, s0_R, win0_R, y_next_RxSxY, dt, envelope: Envelope):
     """All rollouts at once: ``vmap`` over R of a ``lax.scan`` over S steps (Eq. 1, f held per sample).
 
     Args:
@@ -127,11 +152,12 @@ def _starts(split, config: RolloutConfig) -> tuple[np.ndarray, int]:
     return features.rollout_starts(split.parts.length, split.num_lags, num_steps, stride), num_steps
 
 
-def rollout_parts(predict_window_fn: Callable, params, split, config: RolloutConfig = ROLLOUT) -> Rollout:
+def rollout_parts(predict_window_fn: Callable, params, split, config: RolloutConfig) -> Rollout:
     """Simulate every start of ``split`` (a :class:`~helijax.data.pipeline.Split`) with a model.
 
     ``predict_window_fn(params, win [E, W, F]) -> f [E, 6]`` is a registry
     model's ``predict_window``. The split's window length K is the model's.
+    ``config``'s envelope must be resolved (:func:`with_envelope`).
     """
     dt = float(split.parts.dt)
     starts, num_steps = _starts(split, config)
@@ -139,7 +165,7 @@ def rollout_parts(predict_window_fn: Callable, params, split, config: RolloutCon
         raise HelijaxError(f"no part is long enough for a {config.horizon_s} s rollout after {split.num_lags} lags")
     s0, win0, y_next, true = rollout_inputs(split, starts, num_steps)
     t0 = time.perf_counter()
-    s, alive = run_rollouts(predict_window_fn, params, s0, win0, y_next, dt, config.envelope)
+    s, alive = run_rollouts(predict_window_fn, params, s0, win0, y_next, dt, envelope_of(config))
     s = np.asarray(jax.block_until_ready(s))
     wall = time.perf_counter() - t0
     return Rollout(pred=s, true=true, alive=np.asarray(alive), starts=starts,
@@ -153,7 +179,7 @@ def _replay(s0_R, f_RxSx6, dt):
     return jax.vmap(one)(s0_R, f_RxSx6)
 
 
-def replay_observed(split, config: RolloutConfig = ROLLOUT) -> Rollout:
+def replay_observed(split, config: RolloutConfig) -> Rollout:
     """Reference rollout: Eq. 1 driven by the *logged* f̃ (an oracle of the training targets).
 
     Same starts and integrator as :func:`rollout_parts`. It is not a lower bound:
@@ -170,7 +196,7 @@ def replay_observed(split, config: RolloutConfig = ROLLOUT) -> Rollout:
     f_RxSx6 = np.asarray(split.f)[starts[:, :1], t_RxS]
     t0 = time.perf_counter()
     pred = np.asarray(jax.block_until_ready(_replay(jnp.asarray(true[:, 0]), jnp.asarray(f_RxSx6), dt)))
-    alive = np.asarray(inside(jnp.asarray(pred), config.envelope))
+    alive = np.asarray(inside(jnp.asarray(pred), envelope_of(config)))
     alive = np.logical_and.accumulate(alive, axis=1)
     return Rollout(pred=pred, true=true, alive=alive, starts=starts,
                    maneuver=np.asarray(split.parts.maneuver)[starts[:, 0]], dt=dt, wall_s=time.perf_counter() - t0)

@@ -31,7 +31,8 @@ import os
 
 import numpy as np
 
-from helijax import features, models, outputs
+from helijax import features, models, outputs, rollout
+from helijax.configs import Envelope
 from helijax.data.dataset import read_arrays
 from helijax.errors import HelijaxError
 from helijax.version import __version__
@@ -125,7 +126,8 @@ def save_run(directory, name: str, params, prepared, *, config=None, data: dict 
         "arrays": PARAMS_NPZ,
         "prepare": {"rate_hz": float(prepared.rate_hz), "horizon_s": float(prepared.horizon_s),
                     "seed": int(prepared.seed), "split": list(prepared.split_sizes),
-                    "split_parts": {k: s.parts.num_parts for k, s in prepared.splits.items()}},
+                    "split_parts": {k: s.parts.num_parts for k, s in prepared.splits.items()},
+                    "rollout_envelope": _envelope_json(prepared)},
         "rate_hz": float(prepared.rate_hz),
         "window_len": int(spec.num_lags(params)) + 1,
         "controls": list(prepared.control_names),
@@ -139,6 +141,22 @@ def save_run(directory, name: str, params, prepared, *, config=None, data: dict 
     path = os.path.join(directory, MODEL_JSON)
     outputs.write_text_atomic(path, json.dumps(outputs.jsonable(meta), indent=1, allow_nan=False))
     return path
+
+
+def _envelope_json(prepared) -> dict | None:
+    """Where this run's free runs count as diverged (from its training split; the default multiple and margin)."""
+    try:
+        return dataclasses.asdict(rollout.data_envelope(prepared.splits["train"]))
+    except (HelijaxError, KeyError):
+        return None
+
+
+def rollout_config_for(meta: dict, prepared, config):
+    """``config`` with the envelope the run recorded at its fit, else the one of ``prepared``'s training split."""
+    recorded = (meta.get("prepare") or {}).get("rollout_envelope")
+    if config.envelope is None and recorded:
+        return dataclasses.replace(config, envelope=Envelope(float(recorded["max_speed"]), float(recorded["max_rate"])))
+    return rollout.with_envelope(config, prepared.splits["train"])
 
 
 def read_meta(directory) -> dict:

@@ -31,12 +31,12 @@ from importlib import metadata
 import jax
 import numpy as np
 
-from helijax import evaluation, features, models, mpc, outputs, plots, report, runs, sweeps, training
+from helijax import evaluation, features, models, mpc, outputs, plots, report, rollout, runs, sweeps, training
 from helijax.configs import ReluMultistepRecipe, StudyConfig
 from helijax.data import pipeline
 from helijax.dynamics import F_NAMES
 from helijax.fitted import compress
-from helijax.models import linear, predict_split, relu
+from helijax.models import base_choice, linear, predict_split, relu
 from helijax.overrides import digest as overrides_digest
 from helijax.sim import cache
 from helijax.training import multistep
@@ -297,7 +297,8 @@ def base_summary(base) -> dict:
     info = base.info_dict()
     components = info.get("components") or (base.model,) * len(F_NAMES)
     return {"model": base.model, "members": list(linear.mixed_members(base.model)),
-            "components": dict(zip(F_NAMES, components, strict=True))}
+            "components": dict(zip(F_NAMES, components, strict=True)), "choice": base_choice.summary(base),
+            "rule": info.get("rule")}
 
 
 def fit_extensions(prepared, config: StudyConfig, key, res: Results, progress: bool = False) -> dict:
@@ -337,7 +338,8 @@ def fly_models(prepared, config: StudyConfig, res: Results, seed: int, progress:
 def rollouts(prepared, config: StudyConfig, res: Results) -> dict:
     """Multi-step rollouts of every fitted model on the test split; adds a ``rollout`` block to each metrics entry."""
     block = evaluation.evaluate_rollouts({m: (spec.predict_window, p) for m, (spec, p) in res.fitted.items()},
-                                         prepared.splits["test"], prepared.maneuver_names, config.rollout)
+                                         prepared.splits["test"], prepared.maneuver_names,
+                                         rollout.with_envelope(config.rollout, prepared.splits["train"]))
     for m, b in block["models"].items():
         res.metrics[m]["rollout"] = b
     return {"config": block["config"], "wall_s": block["wall_s"], "total_wall_s": block["total_wall_s"]}

@@ -280,7 +280,9 @@ def _depth_row(name, fn, params, prepared, rcfg, fit_s, extra=None) -> dict:
 def sweep_depth(prepared, config: StudyConfig, key) -> dict:
     """relu-deep depth, head layout and training criterion, scored one-step and in rollouts (test split)."""
     # the sweep's own 2 s rollouts (its figure plots the 2 s errors), as before the study's went to 5 s
-    rcfg = evaluation.rollout_config(2.0, RolloutConfig(start_stride_s=config.depth_sweep.rollout_stride_s))
+    rcfg = rollout.with_envelope(
+        evaluation.rollout_config(2.0, RolloutConfig(start_stride_s=config.depth_sweep.rollout_stride_s,
+                                                     envelope=config.rollout.envelope)), prepared.splits["train"])
     t0 = time.perf_counter()
     base, _ = training.fit("quadratic-lag", prepared, config.linear)
     rows = [_depth_row("quadratic-lag", linear.predict_window, base, prepared, rcfg, time.perf_counter() - t0)]

@@ -11,7 +11,7 @@ import helijax
 from helijax import evaluation, features, rollout
 from helijax.cli import main
 from helijax.commands.common import prepare_data
-from helijax.configs import RolloutConfig
+from helijax.configs import Envelope, RolloutConfig
 from helijax.data.dataset import save_dataset
 from helijax.models import predict_split
 
@@ -60,7 +60,7 @@ def test_step_and_rollout_equal_the_rollout_module(fitted, test_split):
     starts = features.rollout_starts(test_split.parts.length, test_split.num_lags, 30, 50)[:5]
     s0, win0, y_next, _ = rollout.rollout_inputs(test_split, starts, 30)
     want, alive = rollout.run_rollouts(model.predict_window, model.params, s0, win0, y_next, model.dt,
-                                       RolloutConfig().envelope)
+                                       Envelope(60.0, 20.0))
     assert bool(np.all(alive))
     u = np.asarray(test_split.parts.u)[starts[:, :1], starts[:, 1:2] + 1 + np.arange(30)[None]]
     got = jax.vmap(model.rollout)(s0, win0, jnp.asarray(u))
@@ -144,10 +144,12 @@ def test_cli_export_and_rollout(fitted, tmp_path, capsys):
     assert tree_digest(ro) == before
 
 
-def result_config(result):
+def result_config(result, model="linear-lag"):
+    """rollout.json's settings; the envelope is each run's own (recorded at its fit), beside its scores."""
     c = result["config"]
     return RolloutConfig(horizon_s=c["horizon_s"], start_stride_s=c["start_stride_s"],
-                         report_horizons_s=tuple(c["report_horizons_s"]), curve_every_s=c["curve_every_s"])
+                         report_horizons_s=tuple(c["report_horizons_s"]), curve_every_s=c["curve_every_s"],
+                         envelope=Envelope(**result["models"][model]["divergence"]["envelope"]))
 
 
 def test_version(capsys):

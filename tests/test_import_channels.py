@@ -16,7 +16,8 @@ from helijax.data import load_dataset
 
 NAMES = ("aileron", "elevator", "rudder", "collective", "throttle", "tail_gain")  # 4 sticks + 2 more channels
 RELU = ["--recipe", "tiny", "--hidden-units", "8", "--steps", "50"]
-SHORT = configs.RolloutConfig(horizon_s=1.0, start_stride_s=None, report_horizons_s=(0.5, 1.0))
+SHORT = configs.RolloutConfig(horizon_s=1.0, start_stride_s=None, report_horizons_s=(0.5, 1.0),
+                               envelope=configs.Envelope(60.0, 20.0))
 
 
 @pytest.fixture(scope="module")

@@ -340,10 +340,12 @@ def test_each_closed_form_fit_runs_once_per_data_set(toy_parts, monkeypatch):
         fitted.append(model) if split is prep.splits["train"] else None) or real(model, K, split, *a))
     ql = training.fit("quadratic-lag", prep)[0]
     assert relu.base_fit(prep).coef.shape == ql.coef.shape  # relu-net's paper base: the baseline row's fit
-    relu.base_fit(prep, base="auto")
+    relu.base_fit(prep, base="auto-one-step")
+    relu.base_fit(prep, base="auto")  # its options, plain and noisy, reuse the same sums
     assert linear.fit(prep, model="quadratic-lag") is ql
     assert fitted == ["quadratic-lag", "linear-lag", "linear-lag-states"]
-    linear.fit(prep, dataclasses.replace(configs.LinearConfig(), ridge=1.0), model="quadratic-lag")
-    assert fitted[-1] == "quadratic-lag" and len(fitted) == 4  # another config is another fit
+    ridged = linear.fit(prep, dataclasses.replace(configs.LinearConfig(), ridge=1.0), model="quadratic-lag")
+    assert ridged is not ql and not np.allclose(ridged.coef, ql.coef)  # another config is another solve,
+    assert len(fitted) == 3  # of the same normal equations
     half = keep_training_parts(prep, 0.5, 0)
     assert half.fits == {} and linear.fit(half, model="quadratic-lag") is not ql  # other data: fitted anew

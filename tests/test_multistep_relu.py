@@ -137,3 +137,23 @@ def test_registry_entry_and_cli_flags():
     args = cli.build_parser().parse_args(["fit", "relu-net", "--data", "d", "--out", "run", "--ms-steps", "30"])
     with pytest.raises(HelijaxError, match="--ms-steps does not apply to relu-net"):
         fit.config_from_args("relu-net", args)
+
+
+def test_joint_fine_tune_trains_the_base_inside_its_blocks(setup):
+    """training="joint": the base's coefficients get a gradient and move, only where a component reads its design."""
+    prep, params, norm, fixed, *_ = setup
+    mixed = linear.fit_mixed(prep, ("quadratic-lag", "linear-lag"))
+    params = dict(params, base=dataclasses.replace(mixed, coef=jnp.asarray(mixed.coef, jnp.float32)))
+    scale = multistep.base_scale(params["base"], prep, norm["f_std"])
+    read = np.asarray(params["base"].coef) != 0
+    assert np.all(np.asarray(scale)[~np.any(read, axis=0, keepdims=True) & ~read] == 0)
+    joint = dataclasses.replace(CFG, training="joint")
+    tuned, report = multistep.fine_tune_relu(params, prep, joint, jax.random.PRNGKey(5))
+    moved = np.asarray(tuned["base"].coef) - np.asarray(params["base"].coef)
+    if report.history[-1]["kept"] == "fine-tuned":
+        assert np.abs(moved).max() > 0
+    assert np.all(moved[np.asarray(scale) == 0] == 0)
+    tp = dict(multistep.to_unit_heads(params["heads"], norm), dbase_DxH=jnp.zeros(np.shape(scale)))
+    fixed = {"base": params["base"], "norm": dict(norm, base_scale=scale)}
+    _, g = multistep.relu_loss_grads(tp, fixed, _batch(setup, 4), 0.01, setup[6], 1.0)
+    assert float(jnp.abs(g["dbase_DxH"]).max()) > 0 and np.all(np.asarray(g["dbase_DxH"])[np.asarray(scale) == 0] == 0)

@@ -44,7 +44,8 @@ def probe(lag=0.0, bias=0.0, gain=0.0):
     return {"lag": jnp.float32(lag), "bias": jnp.full(6, bias, jnp.float32), "gain": jnp.full(6, gain, jnp.float32)}
 
 
-CFG = RolloutConfig(horizon_s=2.0, start_stride_s=0.5)  # shared by the probe tests: one compile
+ENVELOPE = Envelope(max_speed=60.0, max_rate=20.0)  # fixed: these probes have no training split to set it from
+CFG = RolloutConfig(horizon_s=2.0, start_stride_s=0.5, envelope=ENVELOPE)  # shared by the probe tests: one compile
 
 
 def _parts_from_states(s_PT, u_PT, rate_hz, maneuver):
@@ -145,7 +146,7 @@ def _toy_rollout_error(rate_hz, num_samples=420, num_lags=50, num_steps=350):
     win = features.window(split.xy, split.index, num_lags)
     f_true = features.at_index(f_PT, split.index)
     assert float(jnp.max(jnp.abs(fn(None, win) - f_true))) < 2e-3  # the model's one-step f is the true f
-    cfg = RolloutConfig(horizon_s=num_steps * dt, start_stride_s=None)
+    cfg = RolloutConfig(horizon_s=num_steps * dt, start_stride_s=None, envelope=ENVELOPE)
     err = evaluation.state_errors(*_pred_true(fn, split, cfg))
     at = int(round(0.35 * rate_hz))
     return {k: e[:, at].max() for k, e in err.items()}, {k: e[:, : at + 1].max() for k, e in err.items()}
@@ -261,7 +262,7 @@ def level_model(params, win):
     return jax.vmap(_level_f)(win[:, -1, 7:11]) + params
 
 
-LEVEL_CFG = RolloutConfig(horizon_s=5.0, start_stride_s=2.5, report_horizons_s=(0.5, 1.0, 2.0, 5.0))
+LEVEL_CFG = RolloutConfig(horizon_s=5.0, start_stride_s=2.5, report_horizons_s=(0.5, 1.0, 2.0, 5.0), envelope=ENVELOPE)
 
 
 @pytest.fixture(scope="module")

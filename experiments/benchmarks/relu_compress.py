@@ -61,10 +61,11 @@ def relu_pair(quick: bool, relu_run: str | None):
     return model, cmodel, choice, prepared, source, time.perf_counter() - t0
 
 
-def _rollout_2s(model: Model, split, maneuver_names) -> dict:
+def _rollout_2s(model: Model, split, maneuver_names, train_split) -> dict:
     """The 2 s row of the rollout evaluation (every 2 s of each part of ``split``): RMS errors, counts."""
-    ro = rollout.rollout_parts(model.predict_window, model.params, split, configs.ROLLOUT)
-    h = evaluation.rollout_metrics(ro, maneuver_names, configs.ROLLOUT)["horizons"]["2"]
+    cfg = rollout.with_envelope(configs.ROLLOUT, train_split)
+    ro = rollout.rollout_parts(model.predict_window, model.params, split, cfg)
+    h = evaluation.rollout_metrics(ro, maneuver_names, cfg)["horizons"]["2"]
     return {k: h[k] for k in (*ROLLOUT_ERRORS, "n", "diverged")}
 
 
@@ -89,7 +90,7 @@ def run(quick: bool, relu_run: str | None = None) -> dict:
         out[f"one_step_rms_{split_name}"] = {"uncompressed": dict(zip(F_NAMES, map(float, a), strict=True)),
                                              "compressed": dict(zip(F_NAMES, map(float, b), strict=True)),
                                              "relative_change": dict(zip(F_NAMES, rel, strict=True))}
-        ra, rb = (_rollout_2s(m, split, prepared.maneuver_names) for m in (model, cmodel))
+        ra, rb = (_rollout_2s(m, split, prepared.maneuver_names, prepared.splits["train"]) for m in (model, cmodel))
         rrel = {k: _rel(rb[k], ra[k]) for k in ROLLOUT_ERRORS}
         out[f"rollout_2s_{split_name}"] = {"uncompressed": ra, "compressed": rb, "relative_change": rrel}
         worst = max(worst, max(rel), max(rrel.values()))

@@ -44,7 +44,7 @@ def _models(prepared, quick: bool) -> dict:
 def run(quick: bool) -> dict:
     prepared = _prepared(quick)
     test = prepared.splits["test"]
-    cfg = configs.ROLLOUT
+    cfg = rollout.with_envelope(configs.ROLLOUT, prepared.splits["train"])
     result = {"test_parts": int(test.parts.num_parts)}
     first_total, warm_total = 0.0, 0.0
     for name, (fn, params) in _models(prepared, quick).items():

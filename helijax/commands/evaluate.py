@@ -63,11 +63,11 @@ def load_checked(run_dirs, data_dir, allow_other_data: bool) -> list:
     return loaded
 
 
-def _add_rollouts(entry: dict, spec, params, prepared, args, run_dir) -> None:
+def _add_rollouts(entry: dict, spec, params, meta: dict, prepared, args, run_dir) -> None:
     """The entry's free-run block; a split with no part long enough is said on stderr and scored one step only."""
     try:
-        entry["rollout"] = evaluation.evaluate_model_rollouts(spec, params, prepared, args.split,
-                                                              evaluation.rollout_config(args.rollout_seconds))
+        config = runs.rollout_config_for(meta, prepared, evaluation.rollout_config(args.rollout_seconds))
+        entry["rollout"] = evaluation.evaluate_model_rollouts(spec, params, prepared, args.split, config)
     except HelijaxError as err:
         print(f"helijax evaluate: warning: {run_dir}: no rollouts ({err}); try a shorter --rollout-seconds",
               file=sys.stderr)
@@ -95,7 +95,7 @@ def run(args):
         if bad is not None:
             raise HelijaxError(f"{run_dir}: metric {bad} is not finite (the model predicts NaN/inf); nothing written")
         if not args.no_rollouts:
-            _add_rollouts(entry, spec, params, prepared, args, run_dir)
+            _add_rollouts(entry, spec, params, meta, prepared, args, run_dir)
         for warning in (meta.get("fit") or {}).get("warnings", []):
             if "over-fitted" in warning:
                 print(f"helijax evaluate: warning: {run_dir}: {warning} (at fit time)", file=sys.stderr)

@@ -56,8 +56,10 @@ OPTIONS = {
     "--hidden-units": ("relu_hidden_units", dict(type=positive_int, help="hidden units N per head (paper 2500)"),
                        RELU, "hidden_units"),
     "--base": ("relu_base", dict(choices=configs.RELU_BASES, help="the frozen base of Eq. 6: quadratic-lag (the "
-                                 "paper) or auto (per component, the best closed-form model on validation; fast's "
-                                 "default)"), RELU, "base"),
+                                 "paper); auto (per component, the closed-form model, plain or fitted under state "
+                                 "noise, with the best validation score one step ahead and in free runs; fast's "
+                                 "default); auto-one-step (per component, the best one step ahead: the ablation)"),
+                RELU, "base"),
     "--init": ("relu_init", dict(choices=("exemplar", "gaussian"), help="initialisation (Section V-C)"), RELU,
                "init"),
     "--steps": ("relu_steps", dict(type=positive_int, help="optimiser steps (paper 200000, fast: planned within "
@@ -215,9 +217,9 @@ def _warnings(prepared, config=None) -> list[str]:
         elif split.num_examples == 0:
             out.append(f"the {name} split is empty: none of its {split.parts.num_parts} parts gives a window of "
                        f"{prepared.horizon_s:g} s")
-    if getattr(config, "base", None) == "auto" and prepared.splits["val"].num_examples == 0:
-        out.append("--base auto chooses each head's base on the validation split, which is empty: every head "
-                   "falls back to quadratic-lag")
+    if getattr(config, "base", None) in ("auto", "auto-one-step") and prepared.splits["val"].num_examples == 0:
+        out.append(f"--base {config.base} chooses each head's base on the validation split, which is empty: every "
+                   "head falls back to quadratic-lag")
     return out
 
 

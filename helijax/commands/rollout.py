@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 
-from helijax import configs, evaluation, outputs, plots, report
+from helijax import configs, evaluation, outputs, plots, report, runs
 from helijax.commands.common import positive_float, prepared_for
 from helijax.commands.evaluate import check_controls, load_checked
 from helijax.errors import HelijaxError
@@ -56,7 +56,7 @@ def run(args):
                                f"{(need - steps) / rate:g} s of history, then {steps / rate:g} s)")
         key = spec.name if spec.name not in blocks else f"{spec.name}@{os.path.basename(os.path.normpath(run_dir))}"
         result = evaluation.evaluate_rollouts({key: (spec.predict_window, params)}, prepared.splits[args.split],
-                                              prepared.maneuver_names, config)
+                                              prepared.maneuver_names, runs.rollout_config_for(meta, prepared, config))
         blocks[key] = result["models"][key]
     metrics = {name: {"rollout": block} for name, block in blocks.items()}
     with outputs.staged(args.out, "rollout", overwrite=args.overwrite) as tmp:

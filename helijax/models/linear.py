@@ -265,12 +265,26 @@ def fit(prepared, config: LinearConfig | None = None, *, model: str) -> LinearPa
     return params
 
 
+def split_sums(prepared, model: str, num_lags: int, split_name: str, chunk: int = 8192):
+    """:func:`normal_equations` of ``prepared.splits[split_name]``, built once per data set (``Prepared.fits``)."""
+    split = prepared.splits[split_name]
+    memo = getattr(prepared, "fits", None)
+    key = ("sums", model, num_lags, split_name, chunk)
+    hit = None if memo is None else memo.get(key)
+    if hit is not None and hit[0] is split:
+        return hit[1]
+    sums = normal_equations(model, num_lags, split, chunk)
+    if memo is not None:
+        memo[key] = (split, sums)
+    return sums
+
+
 def _fit(prepared, config: LinearConfig, model: str, train, val) -> LinearParams:
     t0 = time.perf_counter()
     K = model_lags(model, prepared, config)
-    G, B, yy, n = normal_equations(model, K, train, config.chunk_examples)
+    G, B, yy, n = split_sums(prepared, model, K, "train", config.chunk_examples)
     if config.ridge is None and val is not None and val.num_examples > 0:
-        C, info = choose_ridge(G, B, n, normal_equations(model, K, val, config.chunk_examples), config)
+        C, info = choose_ridge(G, B, n, split_sums(prepared, model, K, "val", config.chunk_examples), config)
     else:
         ridge = 0.0 if config.ridge is None else config.ridge
         C, info = solve_normal_equations(G, B, n, ridge, config.max_cond, config.rcond)

@@ -38,7 +38,7 @@ import numpy as np
 from helijax import features
 from helijax.configs import BASE_CANDIDATES, ReluRecipe
 from helijax.errors import HelijaxError
-from helijax.models import check_window_width, linear, require_arrays, residual_spec
+from helijax.models import base_choice, check_window_width, linear, require_arrays, residual_spec
 
 NUM_HEADS = 6  # components of f: f_v (3, m/s²) and f_ω (3, rad/s²)
 HEAD_KEYS = ("W", "B", "w", "b")
@@ -199,14 +199,19 @@ def predict_window(params, win_ExWxF):
     return linear.predict_window(params["base"], win_ExWxF) + eta_shared(params["heads"], p_ExD)
 
 
-def base_fit(prepared, config=None, base: str = "quadratic-lag"):
+def base_fit(prepared, config=None, base: str = "quadratic-lag", choice=None):
     """The frozen base of Eq. 6, fitted in closed form on the training split (float32).
 
     ``"quadratic-lag"``: the paper's P, Q (Eq. 5). ``"auto"``: per component, the
-    closed-form model with the lowest validation RMS (:func:`helijax.models.linear.fit_mixed`).
+    closed-form model, plain or fitted under state noise, with the best validation score
+    one step ahead and in free runs (:func:`helijax.models.base_choice.fit_free_run`,
+    ``choice`` its settings). ``"auto-one-step"``: per component, the lowest one-step
+    validation RMS (:func:`helijax.models.linear.fit_mixed`; the ablation).
     """
-    candidates = BASE_CANDIDATES if base == "auto" else (base,)
-    fitted = linear.fit_mixed(prepared, candidates, config)
+    if base == "auto":
+        fitted = base_choice.fit_free_run(prepared, config, choice)
+    else:
+        fitted = linear.fit_mixed(prepared, BASE_CANDIDATES if base == "auto-one-step" else (base,), config)
     return dataclasses.replace(fitted, coef=jnp.asarray(fitted.coef, jnp.float32))
 
 

@@ -206,7 +206,8 @@ def to_unit_heads(heads, norm) -> dict:
 
 
 def from_unit_heads(tp, norm) -> dict:
-    """Trainable heads (:func:`to_unit_heads`) -> relu-net heads on raw p, in f units."""
+    """Trainable heads (:func:`to_unit_heads`) -> relu-net heads on raw p, in f units (a joint fine-tune's base
+    change, ``dbase_DxH``, is :func:`tuned_base`'s)."""
     H, N = tp["w_HxN"].shape
     D = tp["W_DxM"].shape[0]
     heads = {"W": jnp.transpose(tp["W_DxM"].reshape(D, H, N), (1, 0, 2)), "B": tp["B_M"].reshape(H, N),
@@ -253,7 +254,38 @@ def unit_predict_window(params, win_ExWxF):
     z_ExM = _hidden(params["mm"], p_ExD, params["eps"]) + params["B_M"]
     a_ExHxN = relu.phi(z_ExM).reshape(p_ExD.shape[0], *params["w_HxN"].shape)
     eta_ExH = jnp.einsum("ehn,hn->eh", a_ExHxN, params["w_HxN"]) + params["b_H"]
-    return linear.predict_window(params["base"], win_ExWxF) + eta_ExH * norm["f_std"]
+    return linear.predict_window(tuned_base(params), win_ExWxF) + eta_ExH * norm["f_std"]
+
+
+def tuned_base(params):
+    """The base of a joint fine-tune: ``coef + Δ ⊙ scale`` (Δ trainable, ``dbase_DxH``); the frozen base otherwise.
+
+    ``scale`` (``norm["base_scale"]``) is σ_h over each design column's RMS on the training split, zero
+    outside the block a component's base reads: Δ = 1 moves f_h by about σ_h, and no component takes
+    up a design it was not chosen for.
+    """
+    base = params["base"]
+    if "dbase_DxH" not in params:
+        return base
+    return dataclasses.replace(base, coef=base.coef + params["dbase_DxH"] * params["norm"]["base_scale"])
+
+
+def base_scale(base, prepared, f_std_H) -> jnp.ndarray:
+    """``norm["base_scale"]`` of :func:`tuned_base` for ``base`` on ``prepared``'s training split."""
+    rms = []
+    for m in linear.mixed_members(base.model):
+        G, _, _, n = linear.split_sums(prepared, m, base.num_lags, "train")
+        rms.append(np.sqrt(np.diag(G) / n))
+    rms_D = np.concatenate(rms)
+    used_DxH = np.zeros(np.shape(base.coef), bool)
+    start = 0
+    for r in rms:
+        block = slice(start, start + r.shape[0])
+        used_DxH[block] = np.any(np.asarray(base.coef)[block] != 0, axis=0)[None]  # the component reads this member
+        start += r.shape[0]
+    scale = np.where(used_DxH & (rms_D[:, None] > 0), np.asarray(f_std_H)[None] / np.maximum(rms_D, 1e-12)[:, None],
+                     0.0)
+    return jnp.asarray(scale, jnp.float32)
 
 
 def _relu_rollout_terms(small, eps_BxSxM, mm, fixed, batch, dt, x_std):
@@ -350,10 +382,10 @@ def _val_errors(tp, fixed, data, starts_Rx2, one_win, one_f, dt, num_lags: int, 
 
     pred = jax.vmap(one)(s0, win0, y_next)
     true = _logged_window_states(data, starts_Rx2, num_steps)
-    rp, qp, vp, _ = dynamics.split_state(pred)
-    rt, qt, vt, _ = dynamics.split_state(true)
+    rp, qp, vp, wp = dynamics.split_state(pred)
+    rt, qt, vt, wt = dynamics.split_state(true)
     errs = {"v": jnp.linalg.norm(vp - vt, axis=-1), "attitude": jnp.degrees(rotations.angle_between(qp, qt)),
-            "position": jnp.linalg.norm(rp - rt, axis=-1)}
+            "position": jnp.linalg.norm(rp - rt, axis=-1), "w": jnp.linalg.norm(wp - wt, axis=-1)}
     # a rollout that blows up counts as a large finite error, so it is never chosen and never NaNs the score
     rms = {k: jnp.sqrt(jnp.mean(jnp.where(jnp.isfinite(e), jnp.minimum(e, VAL_ERROR_CAP[k]), VAL_ERROR_CAP[k]) ** 2,
                                 axis=0)) for k, e in errs.items()}
@@ -362,14 +394,17 @@ def _val_errors(tp, fixed, data, starts_Rx2, one_win, one_f, dt, num_lags: int, 
     return rms, one_mse
 
 
-VAL_ERROR_CAP = {"v": 100.0, "attitude": 180.0, "position": 1000.0}  # m/s, deg, m: a blown-up rollout's error
+VAL_ERROR_CAP = {"v": 100.0, "attitude": 180.0, "position": 1000.0, "w": 100.0}  # m/s, deg, m, rad/s: blown up
+
+
+VAL_ERRORS = ("v", "attitude", "position", "w")  # the free-run errors the selection score averages
 
 
 class ReluValidation:
     """The fine-tune's selection score on the validation split (lower is better; the one-step start scores 1).
 
     score = (rollout + w · one_step) / (1 + w), where ``rollout`` is the mean over the horizons of
-    ``config.val_horizons_s`` and over v, attitude and position of the validation rollouts' RMS error divided by
+    ``config.val_horizons_s`` and over v, attitude, position and ω of the validation rollouts' RMS error divided by
     the start's, and ``one_step`` the σ-scaled one-step MSE on ``config.val_one_step_examples`` validation
     windows divided by the start's.
     """
@@ -409,7 +444,7 @@ class ReluValidation:
     def parts(self, tp) -> tuple[float, float]:
         """``(rollout, one_step)``: each the candidate's error over the start's (1 at the start)."""
         e = self.errors(tp)
-        ratios = [np.mean(e[k] / np.maximum(self.ref[k], 1e-12)) for k in ("v", "attitude", "position")]
+        ratios = [np.mean(e[k] / np.maximum(self.ref[k], 1e-12)) for k in VAL_ERRORS]
         return float(np.mean(ratios)), e["one_step"] / max(self.ref["one_step"], 1e-30)
 
     def score(self, tp) -> float:
@@ -441,7 +476,8 @@ class ReluTrainer:
 
 
 def fine_tune_relu(params, prepared, config: MultistepConfig | None = None, key=None, *, progress=False):
-    """K-step fine-tune of a fitted relu-net's η heads through their own rollouts, K_r by ``config.curriculum``.
+    """K-step fine-tune of a fitted relu-net's η heads through their own rollouts, K_r by ``config.curriculum``;
+    with ``config.training == "joint"`` the base's coefficients too (:func:`tuned_base`).
 
     Each stage starts from the best of the one before; every stage's start is a
     candidate, the one-step model included, and the candidate with the lowest
@@ -455,8 +491,11 @@ def fine_tune_relu(params, prepared, config: MultistepConfig | None = None, key=
     key = jax.random.PRNGKey(0) if key is None else key
     train_split = prepared.splits["train"]
     norm = relu_norm(params, prepared)
-    fixed = {"base": params["base"], "norm": norm}
     start = to_unit_heads(params["heads"], norm)
+    if config.training == "joint":  # the base's coefficients train too (tuned_base)
+        norm = dict(norm, base_scale=base_scale(params["base"], prepared, norm["f_std"]))
+        start = dict(start, dbase_DxH=jnp.zeros(np.shape(params["base"].coef), jnp.float32))
+    fixed = {"base": params["base"], "norm": norm}
     data = dict(train_data(train_split), fixed=fixed, dt=float(train_split.parts.dt), x_std=scales(train_split))
     val = prepared.splits.get("val")
     validation = ReluValidation(val, fixed, config, start) if val is not None and val.num_examples else None
@@ -474,11 +513,12 @@ def fine_tune_relu(params, prepared, config: MultistepConfig | None = None, key=
         history += [dict(h, stage=i, rollout_steps=int(k_r)) for h in result.history]
         tp, best_score, best_step = result.best_params, np.asarray(result.best_score).tolist(), \
             np.asarray(result.best_step).tolist()
-    kept = "fine-tuned"
-    if validation is not None and validation.available:
+    unchanged = all(np.array_equal(np.asarray(tp[k]), np.asarray(start[k])) for k in start)
+    kept = "one-step start (no stage improved on its validation score)" if unchanged else "fine-tuned"
+    if validation is not None and validation.available and not unchanged:
         roll, _ = validation.parts(tp)
         if not roll <= 1.0:
             tp, kept = start, "one-step start (the fine-tune's validation rollouts were worse)"
     history.append({"kept": kept})
-    tuned = dict(params, heads=from_unit_heads(tp, norm))
+    tuned = dict(params, heads=from_unit_heads(tp, norm), base=tuned_base(dict(tp, base=params["base"], norm=norm)))
     return tuned, FitReport(config, best_score, best_step, history, None)

@@ -42,7 +42,7 @@ from helijax import features
 from helijax.configs import ReluRecipe
 from helijax.data import pipeline
 from helijax.errors import HelijaxError
-from helijax.models import linear, one_step_rms, pad_chunk, relu
+from helijax.models import base_choice, linear, one_step_rms, pad_chunk, relu
 from helijax.training import loop, parallel, relu_budget, relu_ridge
 from helijax.training.loop import Schedule, TrainState, apply_gradients, train
 
@@ -60,6 +60,10 @@ class TrainData:
     inv_std_D: jnp.ndarray  # [D] multiplies windows after centring (1 for raw inputs)
     target_std_H: jnp.ndarray  # [6] residual targets are divided by this (1 for raw targets)
     num_lags: int = struct.field(pytree_node=False)
+    # Training under the base's state noise (ReluRecipe.head_state_noise; base_choice.head_noise): per head, the
+    # std of the noise on each raw window entry [6, D], and the base's change per unit of it [6, D]
+    noise_HxD: jnp.ndarray | None = None
+    noise_map_HxD: jnp.ndarray | None = None
 
 
 @struct.dataclass
@@ -80,9 +84,14 @@ def sample_batch(data: TrainData, key, batch_size: int, num_heads: int = relu.NU
     """Each head's own random minibatch: windows ``[H, B, D]`` (as the network sees them) and targets ``[H, B]``."""
     pick_HxB = jax.random.randint(key, (num_heads, batch_size), 0, data.index.shape[0])
     win = features.window(data.xy, data.index[pick_HxB.reshape(-1)], data.num_lags)
-    x_HxBxD = (win.reshape(num_heads, batch_size, -1) - data.mean_D) * data.inv_std_D
+    p_HxBxD = win.reshape(num_heads, batch_size, -1)
     r_HxB = jnp.take_along_axis(data.residual[pick_HxB], jnp.arange(num_heads)[:, None, None], axis=-1)[..., 0]
-    return x_HxBxD, r_HxB
+    if data.noise_HxD is not None:
+        # the window as a free run might hand it over; the target stays f̃, so the base's share moves with the noise
+        e_HxBxD = jax.random.normal(jax.random.fold_in(key, 1), p_HxBxD.shape) * data.noise_HxD[:, None, :]
+        p_HxBxD = p_HxBxD + e_HxBxD
+        r_HxB = r_HxB - jnp.einsum("hbd,hd->hb", e_HxBxD, data.noise_map_HxD) / data.target_std_H[:, None]
+    return (p_HxBxD - data.mean_D) * data.inv_std_D, r_HxB
 
 
 def loss_grads(heads, W_mm, x_HxBxD, xT_HxDxB, r_HxB):
@@ -238,7 +247,7 @@ def prepare_data(prepared, recipe: ReluRecipe, base=None):
     windows are standardised and the residuals divided by their per-head std.
     """
     train_split = prepared.splits["train"]
-    base = relu.base_fit(prepared, base=recipe.base) if base is None else base
+    base = relu.base_fit(prepared, base=recipe.base, choice=recipe.base_choice) if base is None else base
     width = (train_split.num_lags + 1) * int(train_split.xy.shape[-1])
     mean_D, inv_std_D = np.zeros(width, np.float32), np.ones(width, np.float32)
     data = make_train_data(train_split, base, mean_D, inv_std_D)
@@ -254,6 +263,9 @@ def prepare_data(prepared, recipe: ReluRecipe, base=None):
         mean_D, inv_std_D = np.array(mean_D), np.array(inv_std_D)
         mean_D[:-F], inv_std_D[:-F] = 0.0, 0.0
         data = data.replace(mean_D=jnp.asarray(mean_D), inv_std_D=jnp.asarray(inv_std_D))
+    noise = base_choice.head_noise(base, train_split) if recipe.head_state_noise else None
+    if noise is not None:
+        data = data.replace(noise_HxD=jnp.asarray(noise[0]), noise_map_HxD=jnp.asarray(noise[1]))
     val_split = prepared.splits.get("val")
     val = None
     if val_split is not None and val_split.num_examples:
