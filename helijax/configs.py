@@ -274,9 +274,9 @@ def fast_recipe(**overrides) -> ReluRecipe:
     bfloat16`` is faster where the CPU has bf16 units)."""
     base = ReluRecipe(name="fast", steps=5_000, batch_size=400, optimizer="adam", learning_rate=2e-3,
                       schedule="cosine", warmup_steps=500, standardise=True, unit_gain=True, eval_every=500,
-                      chunk=100, checkpoint_every=1_000, matmul_dtype="float32", base="auto-one-step",
-                      output_init="ridge", ridge_rows=8192, val_rows=8192, patience=5, work_budget=FAST_WORK_BUDGET,
-                      max_epochs=15.0, retries=3)
+                      chunk=100, checkpoint_every=1_000, matmul_dtype="float32", base="auto", output_init="ridge",
+                      ridge_rows=8192, val_rows=8192, patience=5, work_budget=FAST_WORK_BUDGET, max_epochs=15.0,
+                      retries=3)
     return dataclasses.replace(base, **overrides)
 
 
@@ -403,18 +403,17 @@ class MultistepConfig:
 
 
 def relu_multistep(**overrides) -> MultistepConfig:
-    """relu-net-ms: relu-net's η heads through their own rollouts, K_r = 5 -> 10 -> 25 (0.1, 0.2, 0.5 s at 50 Hz).
+    """relu-net-ms: relu-net's η heads and its base's coefficients through their own rollouts, K_r = 10 -> 25
+    (0.2, 0.5 s at 50 Hz), 200 Adam steps of 16 rollouts each at 5e-5, fp32 matmuls (the same arithmetic on every CPU).
 
-    Small batches and bf16 matmuls: a K-step gradient of relu-net streams its
-    23 MB first layer three times per predicted sample. On the paper preset
-    (a 3000-step fast relu-net), learning rate 2e-4 with the state term (λ = 1)
-    took the test 2 s attitude error from 17.2° to 13.3°; 5e-5 without it to
-    14.2°. In both runs the K_r = 25 stage did not improve the validation score,
-    so the K_r = 10 stage's model was kept. Validating at each stage's end only (chunk = steps) gives the same
-    choice in both runs (no mid-stage candidate was best) and saves a third of the validation rollouts.
+    Chosen on validation on the paper preset (issue 33), from relu-net on its free-run base: the old default
+    (η only, K_r = 5 -> 10 -> 25, 100 steps at 2e-4) improved no stage's validation score (the one-step start was
+    kept); at 5e-5 and 200 steps the K_r = 10 stage lowered it to 0.958 (η and base) and 0.962 (η only), and the
+    K_r = 25 and 50 (1 s) stages never did, so the curriculum stops at 25. A K-step gradient of relu-net streams its
+    first layer three times per predicted sample: small batches.
     """
-    base = MultistepConfig(curriculum=(5, 10, 25), rollout_steps=25, state_weight=1.0, steps=100, batch_size=16,
-                           learning_rate=2e-4, chunk_steps=100, matmul_dtype="bfloat16")
+    base = MultistepConfig(curriculum=(10, 25), rollout_steps=25, state_weight=1.0, steps=200, batch_size=16,
+                           learning_rate=5e-5, chunk_steps=100, matmul_dtype="float32", training="joint")
     return dataclasses.replace(base, **overrides)
 
 

@@ -109,10 +109,10 @@ def test_evaluate_no_rollouts_scores_one_step_only_and_the_same(runs, data_dir, 
     assert "@0.5 s" not in (without / "metrics.md").read_text()
 
 
-def test_fit_relu_net_ms_end_to_end_keeps_its_base_and_never_ends_worse(data_dir, tmp_path):
+def test_fit_relu_net_ms_heads_only_keeps_its_base_and_never_ends_worse(data_dir, tmp_path):
     tiny = ["--data", str(data_dir), "--recipe", "tiny", "--hidden-units", "8", "--steps", "100", "--quiet"]
     assert main(["fit", "relu-net-ms", "--out", str(tmp_path / "ms"), *tiny, "--ms-curriculum", "5", "--ms-steps",
-                 "10", "--ms-batch-size", "4"]) == 0
+                 "10", "--ms-batch-size", "4", "--set", "multistep.training=block"]) == 0
     assert main(["fit", "relu-net", "--out", str(tmp_path / "one"), *tiny]) == 0
     meta = json.loads((tmp_path / "ms" / "model.json").read_text())
     assert meta["model"] == "relu-net-ms" and meta["config"]["multistep"]["curriculum"] == [5]

@@ -133,7 +133,7 @@ def test_registry_entry_and_cli_flags():
                                           "64", "--ms-curriculum", "5,10", "--ms-steps", "30"])
     cfg = fit.config_from_args("relu-net-ms", args)
     assert (cfg.recipe.name, cfg.recipe.hidden_units) == ("fast", 64)
-    assert (cfg.multistep.curriculum, cfg.multistep.steps, cfg.multistep.matmul_dtype) == ((5, 10), 30, "bfloat16")
+    assert (cfg.multistep.curriculum, cfg.multistep.steps, cfg.multistep.matmul_dtype) == ((5, 10), 30, "float32")
     args = cli.build_parser().parse_args(["fit", "relu-net", "--data", "d", "--out", "run", "--ms-steps", "30"])
     with pytest.raises(HelijaxError, match="--ms-steps does not apply to relu-net"):
         fit.config_from_args("relu-net", args)

@@ -70,8 +70,10 @@ def test_reproduce_writes_report_metrics_and_figures(run_dir):
     assert ms["best_val_score"][0] <= 1.0 and ms["kept"]
     spec, tuned, _ = runs.load_run(os.path.join(run_dir, "runs", "relu-net-ms"))
     _, start, _ = runs.load_run(os.path.join(run_dir, "runs", "relu-net"))
-    assert spec.name == "relu-net-ms"
-    np.testing.assert_array_equal(np.asarray(tuned["base"].coef), np.asarray(start["base"].coef))
+    assert spec.name == "relu-net-ms" and tuned["base"].model == start["base"].model
+    # the joint fine-tune moves the base only inside the blocks each component reads
+    reads = np.asarray(start["base"].coef) != 0
+    np.testing.assert_array_equal(np.asarray(tuned["base"].coef)[~reads & ~np.any(reads, axis=0)], 0.0)
     # every model is a loadable run that predicts what the report scored
     assert set(summary["runs"]) == expected
     spec, params, meta = runs.load_run(os.path.join(run_dir, "runs", "relu-net"))
@@ -79,6 +81,11 @@ def test_reproduce_writes_report_metrics_and_figures(run_dir):
     assert summary["provenance"]["versions"]["jax"] and "git_commit" in summary["provenance"]
     assert set(summary["relu_base"]["components"]) == {"fv_x", "fv_y", "fv_z", "fw_x", "fw_y", "fw_z"}
     assert "frozen base (Eq. 6), chosen per component" in report
+    choice = summary["relu_base"]["choice"]
+    assert choice["score"] <= 0.0 and len(choice["components"]) == len(choice["one_step_choice"]["components"]) == 6
+    assert "| fw_x |" in report and "the one-step choice" in report  # both scores that chose each component
+    env = metrics["relu-net"]["rollout"]["divergence"]["envelope"]
+    assert "A rollout has left the envelope" in report and f"{env['max_speed']:.1f} m/s" in report
     # exemplar units straddle the data by construction: none starts always on or always off
     assert summary["ablation"]["exemplar"]["useless_units_pct"] == 0.0
     assert [(a["init"], a["rate"]) for a in summary["ablation"]["arms"]] == [
