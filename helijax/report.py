@@ -353,7 +353,8 @@ def fine_tune_lines(summary: dict) -> list[str]:
     cfg = ms["config"]
     ks = " → ".join(str(k) for k in (cfg["curriculum"] or [cfg["rollout_steps"]]))
     score = ms["best_val_score"][0] if ms.get("best_val_score") else None
-    return [f"- {title('relu-net-ms')}: the relu-net above, its η heads trained through their own rollouts "
+    what = "η heads and its base's coefficients" if cfg.get("training") == "joint" else "η heads"
+    return [f"- {title('relu-net-ms')}: the relu-net above, its {what} trained through their own rollouts "
             f"(K_r = {ks} samples, {cfg['steps']} Adam steps of {cfg['batch_size']} rollouts each, learning rate "
             f"{cfg['learning_rate']:g}), {ms['seconds']:.0f} s. Validation score (rollouts and one step, each over "
             f"the one-step start's; the start scores 1): {_f(score, 3)}; saved: {ms['kept']}."]

@@ -76,7 +76,8 @@ def data_envelope(train_split, multiple: float = 2.0, margin=(5.0, 2.0)) -> Enve
     shrinking to its own noise.
     """
     vw = np.asarray(train_split.xy)[np.asarray(train_split.parts.valid_mask())][:, :6]
-    if vw.shape[0] == 0 or not np.all(np.isfinite(vw)):
+    vw = vw[np.all(np.isfinite(vw), axis=1)]
+    if vw.shape[0] == 0:
         raise HelijaxError("the training split has no finite samples to set the rollout envelope from")
     top_v = float(np.max(np.linalg.norm(vw[:, :3], axis=1)))
     top_w = float(np.max(np.linalg.norm(vw[:, 3:6], axis=1)))

@@ -18,8 +18,9 @@ whole ``lax.scan`` (states, windows and Eq. 1).
 
 Two fine-tunes share the loss: :func:`fine_tune` for relu-deep (one K_r, selected on the
 validation K-step loss) and :func:`fine_tune_relu` for the paper's relu-net (``relu-net-ms``: a
-curriculum over K_r, the six η heads only, selected on validation rollouts and one-step error,
-never saved worse on validation rollouts than its one-step start).
+curriculum over K_r, the six η heads and, with ``training = "joint"``, the base's coefficients
+(:func:`tuned_base`), selected on validation rollouts and one-step error, never saved worse on
+validation rollouts than its one-step start).
 
 Axis legend: B rollouts in a batch, S = K_r rollout steps, W window rows, F features per row,
 Y = 2 C control features, D flat window width, H heads (6), N hidden units per head, M = H · N,
