@@ -28,11 +28,11 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from helijax import dynamics, features, models, outputs, rollout, rotations
+from helijax import features, models, outputs, rollout
 from helijax.configs import ROLLOUT, RolloutConfig
 from helijax.dynamics import F_NAMES
 from helijax.errors import HelijaxError
-from helijax.models import predict_split
+from helijax.models import predict_split, stepping
 
 ERROR_NAMES = ("v", "w", "attitude", "position")
 ERROR_UNITS = {"v": "m/s", "w": "rad/s", "attitude": "deg", "position": "m"}
@@ -259,15 +259,8 @@ def markdown_table(metrics: dict) -> str:
 
 
 def state_errors(pred, true) -> dict[str, np.ndarray]:
-    """Per-step error magnitudes ``[..., S + 1]``: v [m/s], ω [rad/s], attitude [deg], position [m]."""
-    rp, qp, vp, wp = dynamics.split_state(jnp.asarray(pred))
-    rt, qt, vt, wt = dynamics.split_state(jnp.asarray(true))
-    errs = {
-        "v": jnp.linalg.norm(vp - vt, axis=-1),
-        "w": jnp.linalg.norm(wp - wt, axis=-1),
-        "attitude": jnp.degrees(rotations.angle_between(qp, qt)),
-        "position": jnp.linalg.norm(rp - rt, axis=-1),
-    }
+    """Per-step error magnitudes ``[..., S + 1]`` (:func:`helijax.models.stepping.state_errors`), as float64."""
+    errs = stepping.state_errors(jnp.asarray(pred), jnp.asarray(true))
     return {k: np.asarray(e, np.float64) for k, e in errs.items()}
 
 

@@ -58,12 +58,6 @@ class Rollout:
     wall_s: float  # s, wall time of the jitted simulation (compile included)
 
 
-def _logged_states(parts, starts_Rx2, num_steps: int) -> np.ndarray:
-    """Logged ``[r q v ω]`` from each start over ``S + 1`` samples: ``[R, S + 1, 13]``."""
-    t_RxS = starts_Rx2[:, 1:2] + np.arange(num_steps + 1)[None]
-    return parts.states()[starts_Rx2[:, :1], t_RxS]
-
-
 rollout_inputs = stepping.logged_inputs  # (s0, win0, y_next, true) of each start: the one home is models.stepping
 
 
@@ -192,7 +186,7 @@ def replay_observed(split, config: RolloutConfig) -> Rollout:
     """
     dt = float(split.parts.dt)
     starts, num_steps = _starts(split, config)
-    true = _logged_states(split.parts, starts, num_steps)
+    true = stepping.logged_states(split.parts, starts, num_steps)
     t_RxS = starts[:, 1:2] + np.arange(num_steps)[None]
     f_RxSx6 = np.asarray(split.f)[starts[:, :1], t_RxS]
     t0 = time.perf_counter()

@@ -139,10 +139,26 @@ class Prepared:
     seed: int = 0  # seed of the split by part
     split_sizes: tuple[int, int, int] = PROTOCOL.split  # the train / val / test proportions it was split with
     control_names: tuple[str, ...] = ()  # names of the control channels (columns of u)
-    # closed-form fits of these splits, (model, LinearConfig) -> (train, val, LinearParams), filled by
-    # helijax.models.linear.fit so that each is fitted once however many models build on it; never copied
-    # by dataclasses.replace (init=False), so a changed data set starts empty
+    # closed-form work on these splits (normal equations, fits, relu-net's free-run base), filled through
+    # :func:`memoised` so that each is done once however many models build on it; never copied by
+    # dataclasses.replace (init=False), so a changed data set starts empty
     fits: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
+
+
+def memoised(prepared, key, compute, splits=("train", "val")):
+    """``compute()`` once per data set: kept in ``prepared.fits[key]`` while ``splits`` are the same objects.
+
+    ``prepared`` without a memo (any object lacking ``fits``) computes every time.
+    """
+    memo = getattr(prepared, "fits", None)
+    held = tuple(prepared.splits.get(s) for s in splits)
+    hit = None if memo is None else memo.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], held, strict=True)):
+        return hit[1]
+    value = compute()
+    if memo is not None:
+        memo[key] = (held, value)
+    return value
 
 
 def without_fits(prepared: Prepared) -> Prepared:

@@ -21,7 +21,7 @@ Score of a base (lower is better; the one-step choice scores 0):
 
 rms_c the one-step validation RMS of component c, e_{q,h} the RMS over the validation
 rollouts of error q ∈ {position, v, attitude, ω} at horizon h (a rollout that blows up
-counts with its error capped: :data:`ERROR_CAP`), ⁰ the one-step choice's.
+counts with its error capped: :data:`helijax.models.stepping.ERROR_CAP`), ⁰ the one-step choice's.
 Every option's design is a block of one union design, so the rollouts compile once.
 Coordinate descent from the one-step choice: each component in turn takes the option
 with the lowest J, the others held, for ``passes`` sweeps or until none changes.
@@ -34,15 +34,15 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from helijax import dynamics, features, rotations
+from helijax import features
 from helijax.configs import BASE_CANDIDATES, BaseChoice, LinearConfig
+from helijax.data import pipeline
 from helijax.errors import HelijaxError
 from helijax.models import linear, stepping
 
 NOISY_DESIGNS = ("linear-lag", "linear-lag-states")  # f linear in every v, ω of the window: the noisy fit is exact
 UNION = linear.MIXED + "+".join(BASE_CANDIDATES)  # every option is a block of this design
 ERRORS = ("position", "v", "attitude", "w")
-ERROR_CAP = {"position": 1000.0, "v": 100.0, "attitude": 180.0, "w": 100.0}  # m, m/s, deg, rad/s: a blown-up rollout
 
 
 class NoFreeRun(HelijaxError):
@@ -176,7 +176,8 @@ class Scorer:
             params = linear.LinearParams(coef=jnp.asarray(self.coef(assign), jnp.float32), model=UNION,
                                          num_lags=self.num_lags, rate_hz=self.rate, num_controls=self.num_controls)
             pred = stepping.free_run(linear.predict_window, params, self.s0, self.win0, self.y_next, self.dt)
-            self._cache[key] = _rollout_errors(np.asarray(pred)[:, self.steps_at], self.true[:, self.steps_at])
+            errs = stepping.state_errors(pred[:, self.steps_at], jnp.asarray(self.true[:, self.steps_at]))
+            self._cache[key] = stepping.capped_rms({q: np.asarray(e, np.float64) for q, e in errs.items()})
         return self._cache[key]
 
     def one_step(self, assign) -> np.ndarray:
@@ -198,19 +199,6 @@ def _block_offsets(num_lags: int, num_controls: int) -> dict[str, int]:
     return out
 
 
-def _rollout_errors(pred, true) -> dict[str, np.ndarray]:
-    rp, qp, vp, wp = dynamics.split_state(jnp.asarray(pred))
-    rt, qt, vt, wt = dynamics.split_state(jnp.asarray(true))
-    errs = {"position": jnp.linalg.norm(rp - rt, axis=-1), "v": jnp.linalg.norm(vp - vt, axis=-1),
-            "attitude": jnp.degrees(rotations.angle_between(qp, qt)), "w": jnp.linalg.norm(wp - wt, axis=-1)}
-    out = {}
-    for q, e in errs.items():
-        e = np.asarray(e, np.float64)
-        e = np.where(np.isfinite(e), np.minimum(e, ERROR_CAP[q]), ERROR_CAP[q])
-        out[q] = np.sqrt(np.mean(e**2, axis=0))  # [len(horizons)]
-    return out
-
-
 def one_step_assignment(opts: list[Option]) -> list[int]:
     """Per component, the plain option with the lowest one-step validation RMS (ties: the earlier design)."""
     plain = [i for i, o in enumerate(opts) if o.noise == 0]
@@ -223,18 +211,17 @@ def fit_free_run(prepared, config: LinearConfig | None = None, choice: BaseChoic
     val = prepared.splits.get("val")
     if val is None or val.num_examples == 0:
         return linear.fit_mixed(prepared, BASE_CANDIDATES, config)  # nothing to choose on: fit_mixed's rule
-    memo, key = getattr(prepared, "fits", None), ("free-run base", config, choice)
-    hit = None if memo is None else memo.get(key)
-    if hit is not None and hit[0] is prepared.splits["train"] and hit[1] is val:
-        return hit[2]  # chosen once per data set: every relu-net of a study shares it
+    # chosen once per data set: every relu-net of a study shares it
+    return pipeline.memoised(prepared, ("free-run base", config, choice), lambda: _choose_or_fall_back(
+        prepared, config, choice))
+
+
+def _choose_or_fall_back(prepared, config: LinearConfig, choice: BaseChoice) -> linear.LinearParams:
     try:
-        params = _choose(prepared, config, choice)
+        return _choose(prepared, config, choice)
     except NoFreeRun as err:  # parts too short to score a free run: the one-step rule, and the base says why
         fitted = linear.fit_mixed(prepared, BASE_CANDIDATES, config)
-        params = dataclasses.replace(fitted, info=fitted.info + (("rule", f"one step only ({err})"),))
-    if memo is not None:
-        memo[key] = (prepared.splits["train"], val, params)
-    return params
+        return dataclasses.replace(fitted, info=fitted.info + (("rule", f"one step only ({err})"),))
 
 
 def _choose(prepared, config: LinearConfig, choice: BaseChoice) -> linear.LinearParams:

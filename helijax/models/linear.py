@@ -37,6 +37,7 @@ import scipy.linalg
 
 from helijax import features
 from helijax.configs import LinearConfig
+from helijax.data import pipeline
 from helijax.errors import HelijaxError
 from helijax.models import ModelSpec, pad_chunk, predict_split, require_arrays
 
@@ -255,28 +256,13 @@ def fit(prepared, config: LinearConfig | None = None, *, model: str) -> LinearPa
     """
     config = (config or LinearConfig()).validate()
     train, val = prepared.splits["train"], prepared.splits.get("val")
-    memo = getattr(prepared, "fits", None)  # fitted once per data set (pipeline.Prepared.fits)
-    hit = None if memo is None else memo.get((model, config))
-    if hit is not None and hit[0] is train and hit[1] is val:
-        return hit[2]
-    params = _fit(prepared, config, model, train, val)
-    if memo is not None:
-        memo[(model, config)] = (train, val, params)
-    return params
+    return pipeline.memoised(prepared, (model, config), lambda: _fit(prepared, config, model, train, val))
 
 
 def split_sums(prepared, model: str, num_lags: int, split_name: str, chunk: int = 8192):
     """:func:`normal_equations` of ``prepared.splits[split_name]``, built once per data set (``Prepared.fits``)."""
-    split = prepared.splits[split_name]
-    memo = getattr(prepared, "fits", None)
-    key = ("sums", model, num_lags, split_name, chunk)
-    hit = None if memo is None else memo.get(key)
-    if hit is not None and hit[0] is split:
-        return hit[1]
-    sums = normal_equations(model, num_lags, split, chunk)
-    if memo is not None:
-        memo[key] = (split, sums)
-    return sums
+    build = lambda: normal_equations(model, num_lags, prepared.splits[split_name], chunk)  # noqa: E731
+    return pipeline.memoised(prepared, ("sums", model, num_lags, split_name, chunk), build, (split_name,))
 
 
 def _fit(prepared, config: LinearConfig, model: str, train, val) -> LinearParams:

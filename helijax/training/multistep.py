@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from helijax import dynamics, features, rotations
+from helijax import features
 from helijax.configs import MultistepConfig
 from helijax.data import pipeline
 from helijax.models import deep, linear, relu, stepping
@@ -383,19 +383,11 @@ def _val_errors(tp, fixed, data, starts_Rx2, one_win, one_f, dt, num_lags: int, 
 
     pred = jax.vmap(one)(s0, win0, y_next)
     true = _logged_window_states(data, starts_Rx2, num_steps)
-    rp, qp, vp, wp = dynamics.split_state(pred)
-    rt, qt, vt, wt = dynamics.split_state(true)
-    errs = {"v": jnp.linalg.norm(vp - vt, axis=-1), "attitude": jnp.degrees(rotations.angle_between(qp, qt)),
-            "position": jnp.linalg.norm(rp - rt, axis=-1), "w": jnp.linalg.norm(wp - wt, axis=-1)}
     # a rollout that blows up counts as a large finite error, so it is never chosen and never NaNs the score
-    rms = {k: jnp.sqrt(jnp.mean(jnp.where(jnp.isfinite(e), jnp.minimum(e, VAL_ERROR_CAP[k]), VAL_ERROR_CAP[k]) ** 2,
-                                axis=0)) for k, e in errs.items()}
+    rms = stepping.capped_rms(stepping.state_errors(pred, true))
     f_hat = unit_predict_window(dict(params, eps=jnp.zeros((one_win.shape[0], M))), one_win)
     one_mse = jnp.mean(((f_hat - one_f) / fixed["norm"]["f_std"]) ** 2)
     return rms, one_mse
-
-
-VAL_ERROR_CAP = {"v": 100.0, "attitude": 180.0, "position": 1000.0, "w": 100.0}  # m/s, deg, m, rad/s: blown up
 
 
 VAL_ERRORS = ("v", "attitude", "position", "w")  # the free-run errors the selection score averages
