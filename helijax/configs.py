@@ -327,6 +327,9 @@ class DeepConfig:
     width: int = 256  # units per hidden layer
     heads: str = "shared"  # "shared": one trunk, 6 outputs; "six": six vmapped nets, 1 output each
     training: str = "block"  # "block": QL frozen (paper's block-coordinate step); "joint": QL trained too
+    # the closed-form base under η: "quadratic-lag" (Eq. 5) | "auto": relu-net's base chosen for the free run
+    # (helijax.models.base_choice) | "auto-one-step": per component, one step ahead alone
+    base: str = "quadratic-lag"
     steps: int = 6000  # Adam steps
     batch_size: int = 256  # examples per step
     learning_rate: float = 1e-3  # peak Adam step size (per standardised unit); cosine decay to 1 %
@@ -339,6 +342,7 @@ class DeepConfig:
     def validate(self) -> "DeepConfig":
         _choice("relu-deep heads", self.heads, DEEP_HEADS)
         _choice("relu-deep training", self.training, DEEP_TRAINING)
+        _choice("relu-deep base", self.base, RELU_BASES)
         _positive_ints(self, ("width", "steps", "batch_size", "chunk_steps", "max_to_keep"))
         if self.depth < 0:
             raise HelijaxError(f"relu-deep depth must be ≥ 0 (got {self.depth})")
@@ -449,6 +453,9 @@ class MLPConfig:
     chunk_steps: int = 500  # steps per jitted chunk; validation RMS checked after each
     patience: int = 10  # early stopping: stop after this many validations without improvement
     max_to_keep: int = 2  # checkpoints kept on disk
+    # i.i.d. Gaussian noise on every v, ω entry of a training window, this fraction of the channel's std on train
+    # (targets unchanged): a free run hands the model windows of its own, imperfect states (0: off)
+    state_noise: float = 0.0
 
     def validate(self) -> "MLPConfig":
         _positive_ints(self, ("steps", "batch_size", "chunk_steps", "patience", "max_to_keep"))
@@ -457,6 +464,9 @@ class MLPConfig:
         _positive_finite("mlp learning rate", self.learning_rate)
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise HelijaxError(f"mlp weight decay must be a finite number ≥ 0 (got {self.weight_decay})")
+        if not (isinstance(self.state_noise, (int, float)) and math.isfinite(self.state_noise)
+                and self.state_noise >= 0):
+            raise HelijaxError(f"mlp state noise must be a finite fraction ≥ 0 (got {self.state_noise})")
         return self
 
     def optimizer_config(self) -> OptimizerConfig:

@@ -360,6 +360,20 @@ def fine_tune_lines(summary: dict) -> list[str]:
             f"the one-step start's; the start scores 1): {_f(score, 3)}; saved: {ms['kept']}."]
 
 
+def free_run_training_lines(config: dict) -> list[str]:
+    """How the MLP and relu-deep were trained for the free run (issue 33's "same treatment"), when they were."""
+    out = []
+    alpha = (config.get("mlp") or {}).get("state_noise") or 0.0
+    if alpha > 0:
+        out.append(f"- {title('mlp')}: trained on windows whose every v, ω carries Gaussian noise of {alpha:g} × "
+                   "that channel's std on train (targets unchanged; `mlp.state_noise`, chosen on validation).")
+    base = (config.get("deep") or {}).get("base", "quadratic-lag")
+    if base != "quadratic-lag":
+        out.append(f"- {title('relu-deep')} and its multi-step fine-tune: η on the `{base}` base "
+                   f"(`deep.base`), the closed-form base relu-net's `--base {base}` gets.")
+    return out
+
+
 def _budget_words(choice) -> str:
     """How a budgeted relu-net chose its N and steps, for the report's first line ('' when it had no budget)."""
     plan = (choice or {}).get("budget")
@@ -441,7 +455,8 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
         lines += ["## Beyond the paper: multi-step rollouts (test split)", "",
                   "RMS state error h seconds after each start, over rollouts still inside the envelope; "
                   "a rollout that leaves it is stopped and counted as diverged.", "", *roll, "",
-                  *base_lines(metrics, summary.get("relu_base")), *fine_tune_lines(summary), ""]
+                  *base_lines(metrics, summary.get("relu_base")), *fine_tune_lines(summary),
+                  *free_run_training_lines(cfg), ""]
         lines += [f"![rollout {q}]({figs[k]})" for q, k in (("v", "rollout_v"), ("attitude", "rollout_attitude"))
                   if k in figs]
         lines.append("")

@@ -11,7 +11,7 @@ from helijax import evaluation, features, models, runs
 from helijax.configs import DeepConfig, tiny_deep
 from helijax.data import pipeline
 from helijax.errors import HelijaxError
-from helijax.models import deep, linear
+from helijax.models import deep, linear, relu
 from helijax.training import relu_deep
 
 
@@ -134,6 +134,23 @@ def test_registry_save_load_round_trip(prep, init, tmp_path):
         prep.splits["test"].num_examples, 6)
 
 
+def test_the_base_is_the_configured_closed_form_fit(prep, base, tmp_path):
+    """Default: the paper's Quadratic Lag; ``base="auto"``: relu-net's free-run base, which the untrained model is."""
+    default = deep.init_params(prep, tiny_deep(), jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(default["base"].coef, jnp.asarray(base.coef, jnp.float32))
+    params = deep.init_params(prep, tiny_deep(base="auto"), jax.random.PRNGKey(0))
+    chosen = relu.base_fit(prep, base="auto")
+    assert params["base"].model == chosen.model and params["base"].model != base.model
+    win = _windows(prep.splits["test"])
+    np.testing.assert_allclose(deep.predict_window(params, win), linear.predict_window(chosen, win), rtol=1e-5,
+                               atol=1e-5)
+    runs.save_run(tmp_path / "auto", "relu-deep", params, prep)
+    spec, again, _ = runs.load_run(tmp_path / "auto")
+    np.testing.assert_array_equal(spec.predict_window(again, win), deep.predict_window(params, win))
+
+
 def test_config_validation():
+    with pytest.raises(HelijaxError, match="relu-deep base must be one of quadratic-lag, auto"):
+        DeepConfig(base="linear-accel").validate()
     with pytest.raises(HelijaxError, match="relu-deep heads must be one of shared, six, not 'seven'"):
         DeepConfig(heads="seven").validate()

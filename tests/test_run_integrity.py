@@ -335,9 +335,11 @@ def test_fit_names_an_empty_split_and_the_base_fallback(toy_parts):
     warnings = fit_command._warnings(prepared, configs.tiny_recipe(base="auto"))
     assert warnings[0] == "the val split is empty: it got 0 of the 2 parts (split 318/152/159 by part; more parts " \
                           "are needed)"
-    assert warnings[-1] == ("--base auto chooses each head's base on the validation split, which is empty: every "
-                            "head falls back to quadratic-lag")
+    assert warnings[-1] == ("--base auto chooses each component's base on the validation split, which is empty: "
+                            "every component falls back to quadratic-lag")
     assert not fit_command._warnings(pipeline.prepare(toy_parts, 50.0, 0.5, 0), configs.tiny_recipe(base="auto"))
+    deep = fit_command._warnings(prepared, configs.tiny_deep(base="auto"))
+    assert deep[-1].startswith("--deep-base auto chooses each component's base")
 
 
 def test_an_unwritable_checkpoint_folder_is_one_line_keeping_the_last_step(tmp_path, monkeypatch):

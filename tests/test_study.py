@@ -172,3 +172,9 @@ def test_budgeted_relu_stage_and_report_name_what_chose_n():
     words = report._budget_words({"budget": {"budget": "time", "ridge_counts": [500], "lam": [0.1],
                                              "matmul_dtype": "float32"}})
     assert "wall-clock budget" in words and "float32 matmuls (the recipe's setting)" in words
+
+
+def test_report_says_how_the_mlp_and_relu_deep_were_trained_for_the_free_run():
+    assert report.free_run_training_lines({"mlp": {"state_noise": 0.0}, "deep": {"base": "quadratic-lag"}}) == []
+    lines = report.free_run_training_lines({"mlp": {"state_noise": 0.03}, "deep": {"base": "auto"}})
+    assert len(lines) == 2 and "noise of 0.03 × that channel's std" in lines[0] and "`auto` base" in lines[1]

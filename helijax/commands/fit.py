@@ -89,6 +89,9 @@ OPTIONS = {
     "--deep-heads": ("deep_heads", dict(choices=configs.DEEP_HEADS, help="shared trunk or six heads"), DEEP, "heads"),
     "--deep-training": ("deep_training", dict(choices=configs.DEEP_TRAINING, help="block (QL frozen) or joint"),
                         DEEP, "training"),
+    "--deep-base": ("deep_base", dict(choices=configs.RELU_BASES, help="the closed-form base under η: "
+                                      "quadratic-lag (default) or, as relu-net's --base, auto / auto-one-step"),
+                    DEEP, "base"),
     "--deep-steps": ("deep_steps", dict(type=positive_int, help="AdamW steps"), DEEP, "steps"),
     "--ms-curriculum": ("ms_curriculum", dict(type=layer_sizes, help="K_r of each fine-tune stage, samples per "
                                               "training rollout, e.g. 5,10,25"), MS, "multistep.curriculum"),
@@ -104,6 +107,9 @@ OPTIONS = {
                            "weight_decay"),
     "--mlp-patience": ("mlp_patience", dict(type=positive_int, help="validations without a new best before "
                                             "stopping"), MLP, "patience"),
+    "--mlp-state-noise": ("mlp_state_noise", dict(type=nonnegative_float, help="train on windows whose v, ω "
+                                                  "carry Gaussian noise of this fraction of each channel's std "
+                                                  "(0 = off)"), MLP, "state_noise"),
 }
 
 
@@ -218,8 +224,9 @@ def _warnings(prepared, config=None) -> list[str]:
             out.append(f"the {name} split is empty: none of its {split.parts.num_parts} parts gives a window of "
                        f"{prepared.horizon_s:g} s")
     if getattr(config, "base", None) in ("auto", "auto-one-step") and prepared.splits["val"].num_examples == 0:
-        out.append(f"--base {config.base} chooses each head's base on the validation split, which is empty: every "
-                   "head falls back to quadratic-lag")
+        flag = "--deep-base" if isinstance(config, configs.DeepConfig) else "--base"
+        out.append(f"{flag} {config.base} chooses each component's base on the validation split, which is empty: "
+                   "every component falls back to quadratic-lag")
     return out
 
 

@@ -5,7 +5,9 @@ Beyond the paper. Eq. 6 keeps its form, with η generalised::
     f = QL(p_t) + σ ⊙ η((p_t − m) ⊙ s)                                   (Eq. 6)
     η(z) = W_L+1ᵀ φ(W_Lᵀ … φ(W_1ᵀ z + b_1) … + b_L) + b_L+1,  φ = max(0, ·)   (Eq. 7–8, L layers)
 
-* ``QL`` is the registry's ``quadratic-lag`` (Eq. 5), fitted in closed form.
+* ``QL`` is the registry's ``quadratic-lag`` (Eq. 5), fitted in closed form, or with
+  ``base="auto"`` relu-net's base chosen for the free run
+  (:func:`helijax.models.relu.base_fit`): the name keeps the paper's default.
   ``training="block"`` freezes it and trains η only — one iteration of the
   paper's block-coordinate descent (Section IV-B); ``"joint"`` starts from the
   same fit and trains QL's coefficients together with η.
@@ -113,7 +115,7 @@ def residual_std(base, split):
 def init_params(prepared, config: DeepConfig, key, base=None):
     """QL fit (closed form), window moments, σ and a fresh η: the untrained model equals QL."""
     train = prepared.splits["train"]
-    base = base if base is not None else linear.fit(prepared, model="quadratic-lag")
+    base = relu.base_fit(prepared, base=config.base) if base is None else base
     base = dataclasses.replace(base, coef=jnp.asarray(base.coef, jnp.float32))
     mean, inv_std = pipeline.window_moments(train)
     mean, inv_std = jnp.asarray(mean), jnp.asarray(inv_std)

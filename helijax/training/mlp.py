@@ -6,6 +6,12 @@ all six components; the run stops after ``patience`` validations without a new
 best and keeps the best (scikit-learn's ``early_stopping``, on helijax's own
 validation split instead of a random tenth of the windows).
 
+``state_noise`` α > 0 trains on windows whose every v, ω entry carries i.i.d.
+Gaussian noise of α × that channel's std on train, the target f̃ unchanged: the
+windows a free run hands over are the model's own, imperfect states, and exact
+differencing of ω stops paying (the MLP's share of issue 33's state noise; relu-net's
+closed-form base gets it in closed form, :mod:`helijax.models.base_choice`).
+
 Axis legend: B minibatch, W window rows, F features per row.
 """
 
@@ -18,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from helijax.configs import MLPConfig
-from helijax.models import mlp, one_step_rms
+from helijax.models import base_choice, mlp, one_step_rms
 from helijax.training.loop import TrainState, apply_gradients, init_state, train
 from helijax.training.relu_deep import OneStepTrainer, sample_batch
 from helijax.training.relu_net import FitReport
@@ -30,9 +36,18 @@ def loss(net, params: mlp.MLPParams, win_BxWxF, f_Bx6):
     return jnp.mean(err**2)
 
 
+def state_noise_std(split, alpha: float) -> np.ndarray:
+    """The noise std of each feature of a window row ``[F]``: α × the channel's std on v, ω, zero elsewhere."""
+    std = np.zeros(int(split.xy.shape[-1]), np.float32)
+    std[:6] = alpha * base_choice.state_std(split)
+    return std
+
+
 def step(state: TrainState, data, key, config: MLPConfig):
     """One AdamW step on the minibatch ``key`` draws: ``-> (state, {"loss": scalar})``."""
     win, f = sample_batch(data, key, config.batch_size, data["fixed"].num_lags)
+    if config.state_noise > 0:
+        win = win + jax.random.normal(jax.random.fold_in(key, 1), win.shape) * data["noise_F"]
     value, grads = jax.value_and_grad(loss)(state.params, data["fixed"], win, f)
     return apply_gradients(state, grads, config.optimizer_config()), {"loss": value}
 
@@ -51,6 +66,7 @@ class Trainer(OneStepTrainer):
 
     def __init__(self, config: MLPConfig, params: mlp.MLPParams, prepared):
         super().__init__(config, params, prepared, patience=config.patience)
+        self.data["noise_F"] = jnp.asarray(state_noise_std(prepared.splits["train"], config.state_noise))
 
     def advance(self, state, run_key, length):
         return scan_steps(state, self.data, run_key, self.config, length)
