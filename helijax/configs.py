@@ -769,8 +769,13 @@ class StudyConfig:
     sweep_hidden_units: tuple[int, ...] = (10, 50, 100, 250, 500, 1000, PAPER_HIDDEN_UNITS, 5000)  # Fig. 6 grid
     sweep_horizon_s: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0)  # s, H grid of make sweep-horizon
     sweep_steps: int | None = None  # ReLU steps per sweep point (None: the recipe's own)
-    deep: DeepConfig = DeepConfig()  # relu-deep of reproduce's beyond-the-paper stage
-    mlp: MLPConfig = MLPConfig()  # the generic MLP, the row to beat
+    # relu-deep of reproduce's beyond-the-paper stage, on relu-net's free-run base: chosen on validation (paper
+    # preset, issue 33: one step 1.085 -> 0.894, 2 s attitude 12.3° -> 6.9°, ω at 0.5 s 0.278 -> 0.339 rad/s)
+    deep: DeepConfig = DeepConfig(base="auto")
+    # the generic MLP, the row to beat, with the free-run treatment relu-net's base gets: state noise α = 0.03
+    # chosen on validation among 0, 0.01, 0.03, 0.1 by relu-net's base score (issue 33; paper preset J -0.032,
+    # 2 s attitude 11.7° -> 10.8°, ω at 0.5 s 0.319 -> 0.287 rad/s, one step 1.004 -> 1.030)
+    mlp: MLPConfig = MLPConfig(state_noise=0.03)
     multistep: MultistepConfig = MultistepConfig(steps=1000)  # its K-step fine-tune (shortened to keep
     # make reproduce under 20 min on 2 cores; its validation loss is nearly flat after 1000 steps)
     relu_multistep: MultistepConfig = relu_multistep()  # relu-net-ms: the main relu-net's K-step fine-tune
@@ -810,8 +815,8 @@ def tiny() -> StudyConfig:
         sweep_hidden_units=(16,),
         sweep_horizon_s=(0.2,),
         sweep_steps=100,
-        deep=tiny_deep(),
-        mlp=tiny_mlp(),
+        deep=tiny_deep(base="auto"),
+        mlp=tiny_mlp(state_noise=0.03),
         multistep=dataclasses.replace(MultistepConfig(), rollout_steps=5, steps=100, batch_size=16, chunk_steps=50),
         relu_multistep=relu_multistep(curriculum=(5,), steps=20, batch_size=8, chunk_steps=10,
                                       val_horizons_s=(0.5, 1.0), val_one_step_examples=1024),
