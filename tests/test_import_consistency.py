@@ -183,3 +183,42 @@ def test_without_unit_labels_the_factor_is_named():
     lim = consistency.Limits(0.2, 0.05, 0.05, {"v": "--vf", "w": "--wf"})
     found = consistency.check(kin, "world", "body", {}, {}, lim, None, {})
     assert len(found) == 1 and "disagree by a factor 0.3048 (ft vs m): a unit error" in found[0].message
+
+
+def _small_rates(k_true: float, noise: float, degrees: bool = False):
+    """Kinematics of a hovering log: ω about 0.01 rad/s, q̇'s rates ``k_true`` ω with ``noise`` rad/s added."""
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=(2000, 3)) * 0.01
+    w_q = k_true * w + rng.normal(size=w.shape) * noise
+    w_log = np.degrees(w) if degrees else w
+    v = rng.normal(size=(2000, 3))
+    return consistency.Kinematics(r_dot=v, v_world={"world": v, "body": v}, w_q=w_q,
+                                  w_body={"body": w_log, "world": w_log})
+
+
+def test_a_consistent_log_with_small_rates_is_no_unit_error():
+    """A factor off 1 that barely lowers the residual (PX4's simulator: 0.81, 0.012 -> 0.011) is not evidence."""
+    lim = consistency.Limits(0.2, 0.08, 0.05, {"v": "--vf", "w": "--wf"})
+    evidence = {}
+    assert consistency.check(_small_rates(0.81, 0.01), "world", "body", {}, {}, lim, None, evidence) == []
+    k, res = evidence["w_scale"], evidence["w_residual"]
+    assert abs(k - 0.81) < 0.05 and res < 0.2, evidence  # the factor is far off 1, and still no refusal
+
+
+def test_small_rates_in_degrees_labelled_radians_are_refused():
+    lim = consistency.Limits(0.2, 0.08, 0.05, {"v": "--vf", "w": "--wf"})
+    found = consistency.check(_small_rates(1.0, 0.002, degrees=True), "world", "body", {}, {}, lim, None, {})
+    assert len(found) == 1 and "disagree by a factor 0.01745 (deg vs rad): a unit error" in found[0].message, found
+    # as noisy as the consistent log above: still refused, as a fit at no scale
+    found = consistency.check(_small_rates(1.0, 0.01, degrees=True), "world", "body", {}, {}, lim, None, {})
+    assert len(found) == 1 and "q̇ against ω fit neither in body (residual 4.3" in found[0].message, found
+
+
+def test_an_unknown_factor_that_halves_the_residual_is_a_unit_error():
+    rng = np.random.default_rng(2)
+    w = rng.normal(size=(2000, 3))
+    kin = consistency.Kinematics(r_dot=w, v_world={"world": w, "body": w}, w_q=0.7 * w + 0.001 * w[::-1],
+                                 w_body={"body": w, "world": w})
+    lim = consistency.Limits(0.5, 0.08, 0.05, {"v": "--vf", "w": "--wf"})
+    found = consistency.check(kin, "world", "body", {}, {}, lim, None, {})
+    assert len(found) == 1 and "[attitude]/[rates] disagree by a factor 0.7: a unit error" in found[0].message, found

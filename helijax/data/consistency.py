@@ -10,7 +10,9 @@ to hundreds of m/s². :func:`check` measures, on the rows a flight keeps
 * ``v``: ṙ against v in the frame used (world, or body rotated by C12);
 * ``w``: the body rates implied by q̇ against ω in the frame used;
 * the best-fit scale of each (ṙ ≈ k v, ω_q ≈ k ω): a factor away from 1 with a good
-  scaled fit is a unit error (0.3048 ft/m, 57.3 deg/rad, 1000 ms/s, 3.6 km/h ...).
+  scaled fit is a unit error when there is evidence for one: the factor is near a known unit
+  ratio (0.3048 ft/m, 57.3 deg/rad, 2π rad/rev, 1000 ms/s, 1e6 µs/s, 3.6 km/h ...), or it cuts
+  the residual to half or less. Another factor is the noise of a log with small rates.
 
 A residual above :attr:`TrajectoryConfig.consistency_max_residual` (or a scale
 off by more than ``consistency_scale_tol``) is a :class:`Problem`: the quantity,
@@ -40,8 +42,12 @@ import numpy as np
 SPEED_FLOOR_MPS = 0.5  # m/s
 RATE_FLOOR_RADPS = 0.2  # rad/s (11 °/s)
 # Known unit ratios a best-fit factor is matched against when the front end names no unit family.
-KNOWN_FACTORS = {"ft vs m": 0.3048, "deg vs rad": math.pi / 180, "a factor 1000 (ms vs s, mm vs m)": 1e-3,
-                 "cm vs m": 0.01, "km/h vs m/s": 1 / 3.6, "kn vs m/s": 1852 / 3600, "mph vs m/s": 0.44704}
+KNOWN_FACTORS = {"ft vs m": 0.3048, "deg vs rad": math.pi / 180, "rad vs rev": 1 / (2 * math.pi),
+                 "a factor 1000 (ms vs s, mm vs m)": 1e-3, "a factor 1e6 (µs vs s)": 1e-6, "cm vs m": 0.01,
+                 "km/h vs m/s": 1 / 3.6, "kn vs m/s": 1852 / 3600, "mph vs m/s": 0.44704}
+# Without a known ratio, a factor is evidence of a unit error only if it cuts the residual to this share or less:
+# a consistent log with small rates fits best at some factor off 1 (0.81 in PX4's simulator) that barely helps.
+UNIT_CUT = 0.5
 
 # units: section -> (labelled unit, {unit: SI value of one unit}) as the front end read it.
 Units = Mapping[str, tuple[str, Mapping[str, float]]]
@@ -105,16 +111,35 @@ def _matching_units(k: float, labelled: str, family: Mapping[str, float], tol: f
     return [u for u, s in family.items() if u != labelled and abs(math.log(s / target)) <= math.log1p(tol)]
 
 
-def _factor_name(k: float, tol: float) -> str:
+def _known_factor(k: float, tol: float) -> str:
+    """The name of the known unit ratio ``k`` (or its inverse) is within ``tol`` of, else ''."""
     for name, f in KNOWN_FACTORS.items():
         if any(abs(math.log(k / x)) <= math.log1p(tol) for x in (f, 1.0 / f)):
-            return f" ({name})"
+            return name
     return ""
 
 
-def _off_scale(k: float, scaled: float, lim: Limits) -> bool:
-    """A best-fit factor away from 1 that fits well: a unit error, even where the plain residual is small."""
-    return k > 0 and abs(math.log(k)) > math.log1p(lim.scale_tol) and scaled <= lim.max_residual
+def _factor_name(k: float, tol: float) -> str:
+    name = _known_factor(k, tol)
+    return f" ({name})" if name else ""
+
+
+def _labelled_ratio(k: float, sides, units: Units, tol: float) -> bool:
+    """``k`` turns a labelled unit of either side into another unit of its family (``big ≈ k small``)."""
+    return any(section in units and _matching_units(k, units[section][0], units[section][1], tol, up)
+               for section, up in zip(sides, (False, True), strict=True))
+
+
+def _off_scale(k: float, res: float, scaled: float, sides, units: Units, lim: Limits) -> bool:
+    """A best-fit factor away from 1 that fits well and is evidence of a unit error, even at a small residual.
+
+    Evidence is a factor near a known unit ratio (or one that turns a labelled unit into another of its
+    family), or a large cut in the residual (to ``UNIT_CUT`` of it or less); any other factor is noise.
+    """
+    if not (k > 0 and abs(math.log(k)) > math.log1p(lim.scale_tol) and scaled <= lim.max_residual):
+        return False
+    return bool(_known_factor(k, lim.scale_tol) or _labelled_ratio(k, sides, units, lim.scale_tol)
+                or scaled <= UNIT_CUT * res)
 
 
 def _unit_problem(k: float, big: str, small: str, units: Units, lim: Limits, what: str, res: float,
@@ -169,7 +194,8 @@ def check(kin: Kinematics, velocity_frame: str, rate_frame: str, units: Units, a
         evidence[f"{kind}_residual"], evidence[f"{kind}_scale"] = res, k
         what = "ṙ against v" if kind == "v" else "q̇ against ω"
         top = lim.good_residual if kind in lim.auto else lim.max_residual
-        if res <= top and not _off_scale(k, scaled, lim):
+        off_scale = _off_scale(k, res, scaled, sides, units, lim)
+        if res <= top and not off_scale:
             continue
         name = "velocity" if kind == "v" else "rates"
         res_other = kin.v_fit(other) if kind == "v" else kin.w_fit(other)
@@ -177,7 +203,7 @@ def check(kin: Kinematics, velocity_frame: str, rate_frame: str, units: Units, a
         found = [(res_other, Problem(name, f"[{name}] looks like {other}-frame {kind} labelled {frame} ({what}: "
                                      f"residual {res:.3g}; in {other} axes it would be {res_other:.3g}); "
                                      f"{lim.frame_fix[kind]} {other}"))]
-        if _off_scale(k, scaled, lim):
+        if off_scale:
             found.append((scaled, _unit_problem(k, *sides, units, lim, what, res, scaled)))
         alt = _alternatives(sections, alternatives, rebuild, v_fit if kind == "v" else w_fit)
         if alt is not None:
