@@ -297,7 +297,7 @@ def interleave(rows) -> bytes:
 
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
-ULOG_TYPES = {"uint64_t": "<u8", "float": "<f4", "bool": "u1", "uint8_t": "u1", "int32_t": "<i4"}
+ULOG_TYPES = {"uint64_t": "<u8", "float": "<f4", "bool": "u1", "uint8_t": "u1", "uint16_t": "<u2", "int32_t": "<i4"}
 
 
 def _ulog_msg(kind: str, payload: bytes) -> bytes:
@@ -328,7 +328,16 @@ ULOG_TOPICS = {
                                 ("float", "pitch"), ("float", "yaw"), ("float", "throttle"), ("bool", "valid")],
     "vehicle_torque_setpoint": [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[3]", "xyz")],
     "vehicle_thrust_setpoint": [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[3]", "xyz")],
+    "vehicle_status": [("uint64_t", "timestamp"), ("uint8_t", "arming_state")],
+    # the layouts of older PX4 (before v1.11 / v1.14) and the other sources of rates and controls
+    "actuator_controls_0": [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[8]", "control")],
+    "sensor_combined": [("uint64_t", "timestamp"), ("float[3]", "gyro_rad")],
+    "input_rc": [("uint64_t", "timestamp"), ("uint16_t[18]", "values"), ("bool", "rc_lost")],
+    "actuator_motors": [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[12]", "control")],
 }
+# vehicle_attitude before PX4 v1.11: the body rates ride along with q, and there is no timestamp_sample
+ULOG_OLD_ATTITUDE = [("uint64_t", "timestamp"), ("float", "rollspeed"), ("float", "pitchspeed"),
+                     ("float", "yawspeed"), ("float[4]", "q")]
 
 
 def ulog_data(fl: Flight, controls: str = "manual") -> dict:
@@ -351,6 +360,33 @@ def ulog_data(fl: Flight, controls: str = "manual") -> dict:
         out["vehicle_torque_setpoint"] = {"timestamp": t_us, "timestamp_sample": t_us - 2000, "xyz": fl.u[:, :3]}
         out["vehicle_thrust_setpoint"] = {"timestamp": t_us, "timestamp_sample": t_us - 2000, "xyz": fl.u[:, 3:6]}
     return out
+
+
+def ulog_old_layout(data: dict, fl: Flight) -> dict:
+    """``data`` (:func:`ulog_data`, setpoint controls) as older PX4 logs it: rates in vehicle_attitude, the
+    controller's outputs in actuator_controls_0 (torques, then the throttle -thrust_z), and the vehicle armed.
+
+    Write it with ``topics={"vehicle_attitude": ULOG_OLD_ATTITUDE}``.
+    """
+    out = {k: v for k, v in data.items() if k not in ("vehicle_angular_velocity", "vehicle_torque_setpoint",
+                                                      "vehicle_thrust_setpoint")}
+    att = data["vehicle_attitude"]
+    out["vehicle_attitude"] = {"timestamp": att["timestamp_sample"], "q": att["q"], "rollspeed": fl.w[:, 0],
+                               "pitchspeed": fl.w[:, 1], "yawspeed": fl.w[:, 2]}
+    t_us = data["vehicle_torque_setpoint"]["timestamp"]
+    control = np.zeros((len(t_us), 8))
+    control[:, :3], control[:, 3] = fl.u[:, :3], -fl.u[:, 5]
+    out["actuator_controls_0"] = {"timestamp": t_us, "timestamp_sample": t_us, "control": control}
+    out["vehicle_status"] = armed_status(t_us)
+    return out
+
+
+def armed_status(t_us, armed: bool = True) -> dict:
+    """vehicle_status at 2 Hz over ``t_us``: arming_state 2 (ARMED) from the second sample on, or 1 throughout."""
+    t = np.asarray(t_us)[::50]
+    state = np.full(len(t), 1, np.uint8)
+    state[1:] = 2 if armed else 1
+    return {"timestamp": t, "arming_state": state}
 
 
 def write_ulog(path, data: dict, *, topics=None, extra: bytes = b"", truncate: int = 0, dropout_after: int = -1,

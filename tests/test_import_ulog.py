@@ -10,7 +10,17 @@ import struct
 
 import numpy as np
 import pytest
-from logwriters import ULOG_TOPICS, round_trip_errors, toy_flight, ulog_data, write_ulog
+from logwriters import (
+    ULOG_OLD_ATTITUDE,
+    ULOG_TOPICS,
+    armed_status,
+    round_trip_errors,
+    toy_flight,
+    toy_index,
+    ulog_data,
+    ulog_old_layout,
+    write_ulog,
+)
 
 from helijax.data import ulog
 from helijax.data.streams import LogFormatError
@@ -156,7 +166,7 @@ def test_files_that_are_not_ulog(tmp_path):
     (tmp_path / "a.ulg").write_bytes(b"\x55\x4c\x6f\x67\x01\x12\x99" + bytes(9))
     _expect(tmp_path / "a.ulg", r".*a.ulg: byte 0: not a ULog file .*")
     _expect(tmp_path / "none", r".*none: no such file or directory")
-    with pytest.raises(LogFormatError, match=r"--controls must be one of manual, setpoint, got 'sticks'"):
+    with pytest.raises(LogFormatError, match=r"--controls must be one of auto, manual, setpoint, motors, got 'sticks'"):
         _import(tmp_path, controls="sticks")
 
 
@@ -171,3 +181,117 @@ def test_a_nan_setpoint_names_its_topic_and_can_be_skipped(toy_parts, tmp_path):
             controls="setpoint")
     parts, report = _import(tmp_path, controls="setpoint", skip=True)
     assert [s[1] for s in report.skipped] == ["vehicle_thrust_setpoint sample 250"] and parts.num_parts == 3
+
+
+# --------------------------------------------------------------------------- every PX4 layout
+
+
+def _six(fl):
+    """``fl`` with six setpoint-like controls: the toy's roll, pitch, yaw torques, no x/y thrust, thrust_z < 0."""
+    u = np.concatenate([fl.u[:, :3], np.zeros((len(fl.t), 2)), -0.5 - 0.2 * fl.u[:, 3:4]], axis=1)
+    return dataclasses.replace(fl, u=u)
+
+
+def test_older_px4_layout_rates_in_attitude_and_actuator_controls(toy_parts, tmp_path):
+    """Before v1.11/v1.14: ω in vehicle_attitude's rollspeed..., the controller's outputs in actuator_controls_0."""
+    fl = _six(toy_flight(toy_parts, 1, idle_s=IDLE_S))
+    write_ulog(tmp_path / "toy_001.ulg", ulog_old_layout(ulog_data(fl, "setpoint"), fl),
+               topics={"vehicle_attitude": ULOG_OLD_ATTITUDE})
+    parts, report = _import(tmp_path)  # --controls auto: no sticks in the log, so the controller's outputs
+    assert parts.control_names == ("torque_x", "torque_y", "torque_z", "thrust_x", "thrust_y", "thrust_z")
+    for p in range(parts.num_parts):
+        row = np.round(parts.t[p] * 100).astype(int)
+        np.testing.assert_allclose(parts.u[p], fl.u[row], atol=1e-6)
+        k, idx = toy_index(parts, p, IDLE_S)
+        np.testing.assert_allclose(parts.w[p], toy_parts.w[k, idx], atol=1e-5)
+    m = report.flights[0].mapping
+    assert m["w"].startswith("vehicle_attitude.rollspeed, pitchspeed, yawspeed [rad/s]")
+    assert m["controls"] == "--controls auto: setpoint (actuator_controls_0)"
+    assert m["armed"].startswith("vehicle_status.arming_state ARMED (2) for ")
+
+
+def test_rates_from_the_gyro_when_nothing_else_has_them(toy_parts, tmp_path):
+    def gyro(data):
+        rates = data.pop("vehicle_angular_velocity")
+        data["sensor_combined"] = {"timestamp": rates["timestamp_sample"], "gyro_rad": rates["xyz"]}
+        return data
+
+    parts, report = _import(write_flights(toy_parts, tmp_path, ks=(0,), change=gyro))
+    assert round_trip_errors(parts, toy_parts, IDLE_S)["w"] < 1e-5
+    assert "sensor_combined.gyro_rad[0]" in report.flights[0].mapping["w"] and "bias not removed" in \
+        report.flights[0].mapping["w"]
+
+
+def test_a_vehicle_never_armed_is_one_line(toy_parts, tmp_path):
+    def disarmed(data):
+        data["vehicle_status"] = armed_status(data["vehicle_attitude"]["timestamp"], armed=False)
+        return data
+
+    write_flights(toy_parts, tmp_path, ks=(0,), change=disarmed)
+    _expect(tmp_path, r".*toy_000.ulg: the vehicle was never armed \(vehicle_status.arming_state is never 2, ARMED, "
+                      r"in its 12 samples over 5.5 s\): the log holds no flight")
+
+
+def test_a_position_never_valid_names_its_flags(toy_parts, tmp_path):
+    def no_gps(data):
+        pos = data["vehicle_local_position"]
+        pos["xy_valid"] = np.zeros_like(pos["xy_valid"])
+        pos["v_xy_valid"] = np.zeros_like(pos["v_xy_valid"])
+        return data
+
+    write_flights(toy_parts, tmp_path, ks=(0,), change=no_gps)
+    _expect(tmp_path, r".*toy_000.ulg: the local position is never valid: vehicle_local_position.xy_valid, "
+                      r"v_xy_valid are false in all \d+ samples \(.* s; no GPS, optical flow or vision\?\), "
+                      r"so nothing can be used")
+
+
+def test_no_pilot_names_the_controls_that_would_work(toy_parts, tmp_path):
+    """An autonomous flight logs one manual_control_setpoint: --controls manual names setpoint; auto takes it."""
+    fl = _six(toy_flight(toy_parts, 2, idle_s=IDLE_S))
+    data = ulog_data(fl, "setpoint")
+    sticks = ulog_data(fl)["manual_control_setpoint"]
+    data["manual_control_setpoint"] = {k: np.asarray(v)[:1] for k, v in sticks.items()}
+    write_ulog(tmp_path / "toy_002.ulg", data)
+    _expect(tmp_path, r".*toy_002.ulg: manual_control_setpoint: 1 usable sample: too few for the pilot's sticks "
+                      r"\(a stream needs at least 2\); --controls setpoint would work \(vehicle_torque_setpoint, "
+                      r"vehicle_thrust_setpoint\)", controls="manual")
+    parts, report = _import(tmp_path)
+    assert parts.control_names[0] == "torque_x" and report.flights[0].mapping["controls"] == \
+        "--controls auto: setpoint (vehicle_torque_setpoint, vehicle_thrust_setpoint)"
+
+
+def test_sticks_from_input_rc_through_the_rc_parameters(toy_parts, tmp_path):
+    params = {"RC_MAP_ROLL": 1, "RC_MAP_PITCH": 2, "RC_MAP_YAW": 4, "RC_MAP_THROTTLE": 3, "RC2_REV": -1.0,
+              "RC1_MIN": 1000.0, "RC1_TRIM": 1520.0, "RC1_MAX": 2000.0}
+
+    def radio(data):
+        sticks = data.pop("manual_control_setpoint")
+        pwm = np.full((len(sticks["timestamp"]), 18), 1500.0)
+        pwm[:, 0] = np.where(sticks["roll"] >= 0, 1520 + 480 * sticks["roll"], 1520 + 520 * sticks["roll"])
+        pwm[:, 1] = 1500 - 500 * sticks["pitch"]  # reversed
+        pwm[:, 3] = 1500 + 500 * sticks["yaw"]
+        pwm[:, 2] = 1000 + 500 * (sticks["throttle"] + 1.0)
+        data["input_rc"] = {"timestamp": sticks["timestamp"], "values": np.round(pwm), "rc_lost": np.zeros(len(pwm))}
+        return data
+
+    parts, report = _import(write_flights(toy_parts, tmp_path, ks=(0,), change=radio, params=params))
+    assert parts.control_names == ("roll", "pitch", "yaw", "throttle")
+    assert round_trip_errors(parts, toy_parts, IDLE_S)["u"] < 3e-3  # whole microseconds
+    m = report.flights[0].mapping
+    assert m["controls"] == "--controls auto: manual (input_rc)" and "pitch values[1] (RC_MAP_PITCH 2; angle, " \
+        "min/trim/max 1000/1500/2000, reversed" in m["u"]
+
+
+def test_motor_commands_use_the_configured_motors(toy_parts, tmp_path):
+    def motors(data):
+        sticks = data["manual_control_setpoint"]
+        control = np.full((len(sticks["timestamp"]), 12), np.nan)  # PX4: NaN where no motor is configured
+        control[:, :4] = 0.5 + 0.25 * np.stack([sticks[k] for k in ("roll", "pitch", "yaw", "throttle")], axis=1)
+        data["actuator_motors"] = {"timestamp": sticks["timestamp"], "timestamp_sample": sticks["timestamp"],
+                                   "control": control}
+        return data
+
+    parts, report = _import(write_flights(toy_parts, tmp_path, ks=(0,), change=motors), controls="motors")
+    assert parts.control_names == ("motor_0", "motor_1", "motor_2", "motor_3")
+    assert report.flights[0].mapping["u"].startswith("actuator_motors.control[0], control[1], control[2], "
+                                                     "control[3] (normalised)")

@@ -92,7 +92,7 @@ def _importer(args):
     if args.format == "dataflash":
         given = {k: getattr(args, k) for k in ("attitude", "rates", "ekf_core", "imu") if getattr(args, k) is not None}
         return dataflash.import_dataflash, {"options": dataclasses.replace(dataflash.DEFAULT_OPTIONS, **given)}
-    return ulog.import_ulog, {"controls": args.controls or "manual"}
+    return ulog.import_ulog, {"controls": args.controls or "auto"}
 
 
 def _progress(paths):
