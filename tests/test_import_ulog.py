@@ -5,6 +5,7 @@ subscriptions and data messages in time order).
 """
 
 import dataclasses
+import os
 import re
 import struct
 
@@ -295,3 +296,19 @@ def test_motor_commands_use_the_configured_motors(toy_parts, tmp_path):
     assert parts.control_names == ("motor_0", "motor_1", "motor_2", "motor_3")
     assert report.flights[0].mapping["u"].startswith("actuator_motors.control[0], control[1], control[2], "
                                                      "control[3] (normalised)")
+
+
+def test_a_real_px4_sitl_flight_imports_with_the_defaults():
+    """PX4's simulator, autonomous (cut from pyulog's sample_px4_events.ulg by tests/data/px4/cut_sample.py).
+
+    Its rates agree with its attitude to 0.012 at a best-fit factor of 0.82: no evidence of a unit error.
+    """
+    path = os.path.join(os.path.dirname(__file__), "data", "px4", "px4_sitl_flight.ulg")
+    parts, report = ulog.import_ulog(path)
+    f = report.flights[0]
+    assert parts.num_parts == 1 and parts.control_names[0] == "torque_x" and not f.inconsistent
+    assert f.evidence["w_residual"] < 0.02 and abs(f.evidence["w_scale"] - 0.82) < 0.01, f.evidence
+    assert f.mapping["controls"] == "--controls auto: setpoint (vehicle_torque_setpoint, vehicle_thrust_setpoint)"
+    with pytest.raises(LogFormatError, match=r"manual_control_setpoint: 0 usable samples: too few for the pilot's "
+                                             r"sticks .*; --controls setpoint would work"):
+        ulog.import_ulog(path, controls="manual")
