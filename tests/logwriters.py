@@ -167,6 +167,8 @@ DF_FORMATS = {
     "RATE": (68, "Qffffffffffff", "TimeUS,RDes,R,ROut,PDes,P,POut,YDes,Y,YOut,ADes,A,AOut"),
     "RCIN": (69, "QHHHHHHHHHHHHHH", "TimeUS,C1,C2,C3,C4,C5,C6,C7,C8,C9,C10,C11,C12,C13,C14"),
     "IMU": (70, "QBffffffIIfBBHH", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ,EG,EA,T,GH,AH,GHz,AHz"),
+    # ArduPilot before 3.6: the first EKF's message, XKF1's fields without the core C
+    "EKF1": (71, "QccCfffffffccce", "TimeUS,Roll,Pitch,Yaw,VN,VE,VD,dPD,PN,PE,PD,GX,GY,GZ,OH"),
 }
 
 
@@ -218,13 +220,15 @@ def pwm_of(u_T, lo, trim, hi, reversed_=False, kind="angle"):
 
 def write_dataflash(path, fl: Flight, *, params: dict | None = None, rcmap=(1, 2, 3, 4), every: dict | None = None,
                     attitude: str = "XKQ", heli: bool = True, extra: bytes = b"", truncate: int = 0,
-                    cores=(0,), imu: bool = False, omit=(), write_params: bool = True, edit=None) -> None:
+                    cores=(0,), imu: bool = False, omit=(), write_params: bool = True, edit=None,
+                    ekf: str = "XKF1") -> None:
     """Write ``fl`` as a DataFlash log: FMT, PARM (RC calibration, RCMAP), then the data messages in time order.
 
     ``fl.u`` columns are roll, pitch, yaw in [-1, 1] and collective in [-1, 1]; they are written as RCIN
     PWM on the channels ``rcmap`` (roll, pitch, throttle, yaw) names. ``every[name] = k`` writes that message
     on every k-th sample only; ``omit`` leaves messages out; ``edit(name, columns)`` may change a message's
     columns before they are packed. ``truncate`` cuts that many bytes off the end; ``extra`` is appended first.
+    ``ekf`` names the position and velocity message (``EKF1``: older ArduPilot, no core field).
     """
     params = dict(params or {})
     w = DataFlashWriter()
@@ -252,7 +256,7 @@ def write_dataflash(path, fl: Flight, *, params: dict | None = None, rcmap=(1, 2
     for c in cores:
         if attitude == "XKQ":
             add("XKQ", {"TimeUS": t_us, "C": np.full(len(t_us), c), **{f"Q{i + 1}": fl.q[:, i] for i in range(4)}})
-        add("XKF1", {"TimeUS": t_us, "C": np.full(len(t_us), c), "Roll": euler[:, 0], "Pitch": euler[:, 1],
+        add(ekf, {"TimeUS": t_us, "C": np.full(len(t_us), c), "Roll": euler[:, 0], "Pitch": euler[:, 1],
                      "Yaw": np.mod(euler[:, 2], 360.0), "VN": v_ned[:, 0], "VE": v_ned[:, 1], "VD": v_ned[:, 2],
                      "PN": fl.r[:, 0], "PE": fl.r[:, 1], "PD": fl.r[:, 2]})
     wd = np.degrees(fl.w)

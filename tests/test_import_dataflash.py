@@ -212,3 +212,23 @@ def test_a_parameter_that_changes_is_a_warning(good):
     path.write_bytes(data[:at] + parm + data[at:])
     _, report = _import(path)
     assert any("PARM RC1_MIN changes during the log (1100 -> 1000)" in w for w in report.flights[0].warnings)
+
+
+def test_rc_that_never_carries_a_signal_is_named(good):
+    def dead(name, cols):
+        if name == "RCIN":
+            cols = {k: (v if k == "TimeUS" else np.zeros(len(v))) for k, v in cols.items()}
+        return cols
+
+    _expect(good(edit=dead), r".*toy_000.bin: RCIN never carries an RC signal: in all \d+ messages some mapped "
+                             r"channel \(C1, C2, C3, C4\) is outside 800..2200 µs \(values seen: 0; 0 is no receiver "
+                             r"signal\), so the log has no pilot's sticks")
+
+
+def test_the_first_ekf_of_older_arducopter(toy_parts, pwm_u, tmp_path):
+    """ArduPilot before 3.6 logged the EKF's position and velocity as EKF1 (no core field), its attitude in ATT."""
+    write_flights(toy_parts, pwm_u, tmp_path, ks=(0,), attitude="ATT", ekf="EKF1")
+    parts, report = _import(tmp_path)
+    m = report.flights[0].mapping
+    assert round_trip_errors(parts, toy_parts, IDLE_S, u_true=pwm_u)["v"] < 1e-5
+    assert m["r"].startswith("EKF1.PN, PE, PD [m]") and m["q"].startswith("ATT.")

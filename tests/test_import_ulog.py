@@ -23,7 +23,7 @@ from logwriters import (
     write_ulog,
 )
 
-from helijax.data import ulog
+from helijax.data import streams, ulog
 from helijax.data.streams import LogFormatError
 
 IDLE_S = 2.0
@@ -312,3 +312,18 @@ def test_a_real_px4_sitl_flight_imports_with_the_defaults():
     with pytest.raises(LogFormatError, match=r"manual_control_setpoint: 0 usable samples: too few for the pilot's "
                                              r"sticks .*; --controls setpoint would work"):
         ulog.import_ulog(path, controls="manual")
+
+
+def test_no_segment_long_enough_names_how_long_each_was(toy_parts, tmp_path):
+    def flicker(data):
+        pos = data["vehicle_local_position"]
+        pos["xy_valid"] = (np.arange(len(pos["xy_valid"])) % 60) >= 5  # 0.05 s lost every 0.6 s
+        return data
+
+    write_flights(toy_parts, tmp_path, ks=(0,), change=flicker)
+    with pytest.raises(LogFormatError) as e:
+        streams.import_to_dataset(ulog.import_ulog, tmp_path, tmp_path / "out", rate_hz=100.0, part_s=1.0)
+    msg = str(e.value)
+    assert "\n" not in msg and not (tmp_path / "out").exists(), msg
+    assert re.search(r"no part survived the import \(.*\): no continuous segment after the start is long enough, "
+                     r"the longest is 0\.5\d s \(segments \[s\]: toy_000 0\.5\d, 0\.5\d, ", msg), msg

@@ -102,3 +102,14 @@ def test_prepare_on_toy_parts_uses_paper_protocol(toy_parts):
     assert prep.splits["train"].num_examples == 6 * per_part
     labels = prep.splits["test"].example_maneuver()
     assert labels.shape == (3 * per_part,) and labels.max() < len(prep.maneuver_names)
+
+
+def test_parts_all_shorter_than_the_window_name_h_and_the_longest():
+    from helijax.errors import HelijaxError
+
+    parts = _parts(P=3, T=40, rate=50.0, lengths=[10, 20, 12])
+    with pytest.raises(HelijaxError) as e:
+        pipeline.prepare(parts, rate_hz=50.0, horizon_s=0.5)
+    assert str(e.value) == ("every part is shorter than the window: H = 0.5 s needs parts of more than 25 samples "
+                            "at 50 Hz, and the longest of the 3 parts has 20 (0.4 s); import longer parts or choose "
+                            "a shorter H")

@@ -295,6 +295,12 @@ def rc_controls(log: DataFlashLog, params: dict) -> tuple[Stream, tuple[str, ...
         note += f" (defaults: {', '.join(defaulted)})" if defaulted else ""
         note += f"; {clipped} samples outside min..max clipped as ArduPilot does" if clipped else ""
         mapping[f"u.{axis}"] = note
+    if not valid.any():
+        seen = sorted({int(x) for c in sorted(set(chans.values())) for x in np.unique(got[f"C{c}"])[:4]})
+        raise LogFormatError(f"{log.path}: RCIN never carries an RC signal: in all {t.size} messages some mapped "
+                             f"channel ({', '.join(f'C{c}' for c in sorted(set(chans.values())))}) is outside "
+                             f"{PWM_VALID[0]:g}..{PWM_VALID[1]:g} µs (values seen: {', '.join(map(str, seen))}; 0 is "
+                             "no receiver signal), so the log has no pilot's sticks")
     stream = Stream("RCIN", t, np.stack(cols, axis=1), where, valid)
     return stream, tuple(a for a, _, _ in axes), mapping
 
@@ -302,12 +308,16 @@ def rc_controls(log: DataFlashLog, params: dict) -> tuple[Stream, tuple[str, ...
 # --------------------------------------------------------------------------- one flight
 
 
+# EKF3, EKF2, and the first EKF of ArduPilot before 3.6 (EKF1, the same fields without a core C)
+EKF_MESSAGES = ("XKF1", "NKF1", "EKF1")
+
+
 def _ekf(log: DataFlashLog) -> str:
-    for name in ("XKF1", "NKF1"):
+    for name in EKF_MESSAGES:
         if log.has(name):
             return name
-    raise LogFormatError(f"{log.path}: no XKF1 or NKF1 message (the EKF's NED position and velocity; "
-                         "is EKF logging on in LOG_BITMASK?)")
+    raise LogFormatError(f"{log.path}: no XKF1 or NKF1 message (the EKF's NED position and velocity; nor EKF1, "
+                         "their message before ArduPilot 3.6; is EKF logging on in LOG_BITMASK?)")
 
 
 def _attitude(log: DataFlashLog, opts: DataFlashOptions, ekf: str) -> tuple[Stream, str]:

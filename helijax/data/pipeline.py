@@ -19,6 +19,7 @@ from scipy import signal
 from helijax import features
 from helijax.configs import PROTOCOL
 from helijax.data.dataset import ARRAY_FIELDS, Parts
+from helijax.errors import HelijaxError
 
 SPLIT_NAMES = ("train", "val", "test")
 
@@ -174,6 +175,11 @@ def prepare(parts: Parts, rate_hz: float = PROTOCOL.rate_hz, horizon_s: float = 
     num_lags = features.lags_for(horizon_s, rate_hz)
     keep = np.flatnonzero(parts.length > num_lags)
     dropped = parts.num_parts - keep.size
+    if parts.num_parts and not keep.size:
+        longest = int(parts.length.max())
+        raise HelijaxError(f"every part is shorter than the window: H = {horizon_s:g} s needs parts of more than "
+                           f"{num_lags} samples at {rate_hz:g} Hz, and the longest of the {parts.num_parts} parts "
+                           f"has {longest} ({longest / rate_hz:g} s); import longer parts or choose a shorter H")
     parts = parts.select(keep)
     idx = split_parts(parts.num_parts, seed, sizes)
     return Prepared(

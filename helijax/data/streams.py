@@ -392,6 +392,18 @@ def import_logs(paths: Sequence[str], read: Callable[[str], LogFlight], *, src: 
                                    meta=full, control_names=next(iter(names)) if names else None)
 
 
+def _segments(report: ImportReport) -> str:
+    """Why no segment gave a part: the longest, and each flight's, in seconds (empty when none was left)."""
+    lengths = {f.name: f.segment_s for f in report.flights if f.segment_s}
+    if not lengths:
+        return ""
+    each = "; ".join(f"{name} {', '.join(f'{s:.2f}' for s in sorted(seg, reverse=True)[:5])}"
+                     f"{' ...' if len(seg) > 5 else ''}" for name, seg in list(lengths.items())[:3])
+    longest = max(s for seg in lengths.values() for s in seg)
+    return (f": no continuous segment after the start is long enough, the longest is {longest:.2f} s "
+            f"(segments [s]: {each}{'; ...' if len(lengths) > 3 else ''})")
+
+
 def write_dataset(parts: Parts, report: ImportReport, src: str, out, overwrite: bool) -> None:
     """Write an import's parts atomically; an import without a part is an error (nothing is written)."""
     if parts.num_parts == 0:
@@ -400,7 +412,7 @@ def write_dataset(parts: Parts, report: ImportReport, src: str, out, overwrite: 
         short = f", or shorter of >= {report.min_part_s:g} s" if report.min_part_s < report.part_s else ""
         raise LogFormatError(f"{src}: no part survived the import (parts of {report.part_s:g} s{short}; "
                              f"{len(report.flights)} flights; dropped {drops or 'nothing'}; "
-                             f"{len(report.skipped)} skipped rows or samples)")
+                             f"{len(report.skipped)} skipped rows or samples){_segments(report)}")
     save_dataset(parts, out, overwrite=overwrite)
 
 

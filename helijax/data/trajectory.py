@@ -398,6 +398,7 @@ class FlightReport:
     start_note: str = ""  # what the start rule dropped and why
     gaps: int = 0  # time steps over gap_threshold_s in the span used
     segments: int = 0  # continuous runs of valid rows
+    segment_s: list = dataclasses.field(default_factory=list)  # the length [s] of each, before the filter warm-up
     parts: int = 0
     short_parts: int = 0  # of which shorter than part_s (a segment's tail of at least min_part_s)
     kept_s: float = 0.0  # seconds in parts
@@ -640,6 +641,7 @@ def _continuous_segments(t, r, q, v, w, accel, keep_N, cfg, rep) -> list[tuple]:
     dt = 1.0 / cfg.state_rate_hz
     spans = segments(t, keep_N, cfg.gap_threshold_s)
     rep.segments = len(spans)
+    rep.segment_s = [round((b - a) * dt, 3) for a, b in spans]
     rep.dropped_s["short_segment"] = sum(b - a for a, b in spans if b - a < MIN_DIFF_ROWS) * dt
     return [_segment(t, r, q, v, w, accel, a, b, dt) for a, b in spans if b - a >= MIN_DIFF_ROWS]
 

@@ -175,7 +175,9 @@ def normal_equations(model: str, num_lags: int, split, chunk: int = 8192):
     index = np.asarray(split.index)
     n = index.shape[0]
     if n == 0:
-        raise HelijaxError(f"no training examples with a window of {num_lags + 1} samples")
+        raise HelijaxError(f"no training examples with a window of {num_lags + 1} samples: the split has "
+                           f"{split.parts.num_parts} parts (longest {int(max(split.parts.length, default=0))} "
+                           "samples); a data set of very few parts leaves the training split empty")
     chunk = min(chunk, n)
     G = B = yy = None
     for start in range(0, n, chunk):
