@@ -45,7 +45,7 @@ lint: ## ruff over the package, experiments and tests
 	$(VENV)/bin/ruff check helijax experiments tests
 
 bench: ## speed/memory and time-to-accuracy benchmarks, JSON + figure under bench/ (RELU_RUN=run: the relu-net to compress and time)
-	$(PY) -m experiments.bench --out bench $(if $(RELU_RUN),--relu-run $(RELU_RUN))
+	$(PY) -m experiments.bench --out bench $(if $(RELU_RUN),--relu-run $(RELU_RUN)) $(if $(OVERWRITE),--overwrite)
 
 simulate: ## generate the simulator data set (CONFIG=paper|tiny, SEED) into the cache under data/ (reproduce imports it from there)
 	$(VENV)/bin/helijax simulate --preset $(CONFIG) --seed $(SEED)

@@ -38,6 +38,7 @@ MARKERS = {
     "rollout": "rollout.json",  # helijax rollout --out
     "mpc": "mpc.json",  # helijax mpc --out
     "logs": "logs.json",  # helijax simulate --format stanford: flight logs in the Stanford layout
+    "bench": "bench.json",  # make bench (experiments/bench.py)
 }
 # A fitted run that was killed before it finished: its resumable checkpoints.
 IN_PROGRESS_RUN = os.path.join("checkpoints", "run.json")

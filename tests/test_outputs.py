@@ -126,3 +126,13 @@ def test_cli_import_onto_its_own_source_keeps_the_raw_logs(tmp_path, capsys):
     err = one_line_error(["import-stanford", str(root), "--out", str(root)], capsys)
     assert str(root) in err
     assert tree_digest(root) == before
+
+
+def test_bench_refuses_a_folder_that_is_not_a_benchmark_result_before_any_work(tmp_path, capsys):
+    from experiments import bench
+
+    (tmp_path / "notes.txt").write_text("mine")
+    assert bench.main(["--out", str(tmp_path), "--only", "no_such_benchmark"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"bench: error: {tmp_path}: exists and is not a helijax output (no bench.json); refusing to " \
+                  "write a bench there" and (tmp_path / "notes.txt").read_text() == "mine"
