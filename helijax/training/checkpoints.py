@@ -11,6 +11,12 @@ kill between them can never lose half the history.
   horizon would mix runs).
 * If the newest checkpoint is unreadable (truncated or zeroed files), the
   newest intact one is used, with a warning saying which.
+* A folder that cannot be written is found before orbax starts a save, and is
+  one error naming the last intact step.
+
+helijax says each of these in its own one line; orbax's and tensorstore's
+messages about them (absl logs, a failed save's never-awaited coroutine, a failed
+restore's reads ending on a closed event loop) are kept off stderr.
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ import json
 import logging
 import os
 import shutil
+import sys
+import tempfile
 import warnings
 
 import jax
@@ -33,15 +41,61 @@ RUN_JSON = "run.json"
 
 
 @contextlib.contextmanager
-def _quiet_absl():
-    """Orbax logs an ERROR of its own for each corrupt step it reads; :meth:`Checkpoints.restore` says it once."""
+def _quiet_orbax():
+    """Orbax's own logs and warnings off for one call: helijax reports what they are about in one line.
+
+    Its absl logs (an ERROR for each corrupt step read, a WARNING for each missing
+    metadata file); and, after a save that failed, the RuntimeWarning of the
+    coroutine it built for that save and never awaited, raised from its worker
+    thread while :meth:`Checkpoints.save` waits for it (``catch_warnings``
+    changes the process's filters, so that thread's warning is filtered too).
+    """
     logger = logging.getLogger("absl")
     level = logger.level
     logger.setLevel(logging.CRITICAL)
     try:
-        yield
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"coroutine '_async_serialize\w*' was never awaited",
+                                    category=RuntimeWarning)
+            yield
     finally:
         logger.setLevel(level)
+
+
+class _AbandonedReads:
+    """``sys.unraisablehook`` while a :class:`Checkpoints` may restore: drops tensorstore's late reads.
+
+    When orbax's restore of a corrupt step fails, it closes its event loop with
+    reads still in flight; each that ends later tries to post to the closed loop
+    and is reported as an unraisable ``RuntimeError: Event loop is closed`` from
+    tensorstore's threads, at any time until the run ends. Exactly that error is
+    dropped; every other one goes on to the hook that was there before.
+    """
+
+    def __init__(self):
+        self.previous = sys.unraisablehook
+        self.active = True
+        sys.unraisablehook = self
+
+    def __call__(self, unraisable):
+        if not (self.active and _read_on_closed_loop(unraisable)):
+            self.previous(unraisable)
+
+    def remove(self) -> None:
+        self.active = False
+        if sys.unraisablehook is self:
+            sys.unraisablehook = self.previous
+
+
+def _read_on_closed_loop(unraisable) -> bool:
+    """True for the unraisable ``RuntimeError('Event loop is closed')`` of asyncio's ``call_soon_threadsafe``."""
+    tb = unraisable.exc_traceback
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return (unraisable.object is None and unraisable.exc_type is RuntimeError
+            and str(unraisable.exc_value) == "Event loop is closed" and tb is not None
+            and tb.tb_frame.f_code.co_name == "_check_closed"
+            and os.path.basename(tb.tb_frame.f_code.co_filename) == "base_events.py")
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -71,8 +125,9 @@ class Checkpoints:
         outputs.make_dir(self.directory)
         self.identity = json.loads(json.dumps(identity))  # as it will read back
         self._ocp = ocp
+        self._late_reads = None  # the hook that drops a failed restore's late reads, until close()
         options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
-        with _quiet_absl():
+        with _quiet_orbax():
             self.manager = ocp.CheckpointManager(self.directory, options=options)
             latest = self.manager.latest_step()
         run_json = os.path.join(self.directory, RUN_JSON)
@@ -100,21 +155,26 @@ class Checkpoints:
                                f"{shown}{' ...' if len(diff) > 4 else ''}")
 
     def latest_step(self) -> int | None:
-        return self.manager.latest_step()
+        with _quiet_orbax():
+            return self.manager.latest_step()
 
     def save(self, step: int, tree, history: list) -> None:
         """Save the array pytree ``tree`` and the JSON ``history`` as checkpoint ``step``, atomically."""
         ocp = self._ocp
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), history=ocp.args.JsonSave(history))
         try:
-            with _quiet_absl():
+            # Checked first, so orbax never starts a save it cannot finish (it would leave a coroutine un-awaited)
+            probe = tempfile.mkdtemp(prefix=".writable-", dir=self.directory)
+            os.rmdir(probe)
+            with _quiet_orbax():
                 self.manager.save(int(step), args=args, force=True)
                 self.manager.wait_until_finished()
         except Exception as e:  # noqa: BLE001 -- orbax wraps the OSError; anything else is re-raised
             cause = _os_error(e)
             if cause is None:
                 raise
-            intact = [s for s in self.manager.all_steps() if s != int(step)]
+            with _quiet_orbax():
+                intact = [s for s in self.manager.all_steps() if s != int(step)]
             kept = f"the last intact checkpoint, step {max(intact)}, is kept" if intact else "no checkpoint was kept"
             raise HelijaxError(f"{self.directory}: cannot write checkpoint step {step} ({type(cause).__name__}: "
                                f"{cause.strerror or cause}); {kept}; make the folder writable and rerun with "
@@ -125,14 +185,18 @@ class Checkpoints:
         ocp = self._ocp
         abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), jnp.asarray(a).dtype), like)
         tried, unreadable = [], []
-        for step in sorted(self.manager.all_steps(), reverse=True):
+        if self._late_reads is None:
+            self._late_reads = _AbandonedReads()
+        with _quiet_orbax():
+            steps = sorted(self.manager.all_steps(), reverse=True)
+        for step in steps:
             empty = _empty_store_file(os.path.join(self.directory, str(step)))
             if empty:  # tensorstore would fail on it from its own threads, printing tracebacks of a closed loop
                 tried.append(f"step {step} (empty {os.path.relpath(empty, self.directory)})")
                 unreadable.append(step)
                 continue
             try:
-                with _quiet_absl():  # orbax logs its own ERROR for a corrupt step; we report it in one line below
+                with _quiet_orbax():  # a corrupt step is reported in one line below
                     got = self.manager.restore(step, args=ocp.args.Composite(
                         state=ocp.args.StandardRestore(abstract), history=ocp.args.JsonRestore()))
                 tree, history = got["state"], got["history"]
@@ -152,19 +216,27 @@ class Checkpoints:
 
     def _remove(self, steps) -> None:
         """Delete unreadable checkpoints (helijax's own) so the resumed run can write those steps again."""
-        for step in steps:
-            try:
-                self.manager.delete(step)
-            except Exception:  # noqa: BLE001 — orbax may not parse a corrupt step; its directory is ours
-                shutil.rmtree(os.path.join(self.directory, str(step)), ignore_errors=True)
-        self.manager.reload()
+        with _quiet_orbax():
+            for step in steps:
+                try:
+                    self.manager.delete(step)
+                except Exception:  # noqa: BLE001 — orbax may not parse a corrupt step; its directory is ours
+                    shutil.rmtree(os.path.join(self.directory, str(step)), ignore_errors=True)
+            self.manager.reload()
 
     def wait(self) -> None:
-        self.manager.wait_until_finished()
+        with _quiet_orbax():
+            self.manager.wait_until_finished()
 
     def close(self) -> None:
-        """Finish pending saves and release orbax's background workers."""
-        self.manager.close()
+        """Finish pending saves, release orbax's background workers and put back the unraisable hook."""
+        try:
+            with _quiet_orbax():
+                self.manager.close()
+        finally:
+            if self._late_reads is not None:
+                self._late_reads.remove()
+                self._late_reads = None
 
 
 def _os_error(e: BaseException) -> OSError | None:
