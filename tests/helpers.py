@@ -2,6 +2,7 @@
 
 import hashlib
 import os
+import subprocess
 
 import numpy as np
 from scipy import signal
@@ -20,6 +21,14 @@ def tree_digest(root) -> dict:
             p = os.path.join(dp, f)
             out[os.path.relpath(p, root)] = hashlib.sha256(open(p, "rb").read()).hexdigest()
     return out
+
+
+def lock_folder(path, locked: bool) -> None:
+    """Make a folder unwritable (root ignores modes: the immutable flag, chattr) or writable again."""
+    if os.geteuid() == 0:
+        subprocess.run(["chattr", "+i" if locked else "-i", str(path)], check=True, capture_output=True)
+    else:
+        os.chmod(path, 0o555 if locked else 0o755)
 
 
 def filtered_true_f_errors(parts, report, toy, idle_s: float, toy_rate_hz: float = 100.0) -> np.ndarray:

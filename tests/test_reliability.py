@@ -5,7 +5,10 @@ line on stderr, and that pre-existing files are unchanged."""
 import dataclasses
 import json
 import os
+import re
 import shutil
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +23,7 @@ from helijax.outputs import OutputError
 from helijax.training import loop, relu_net
 from helijax.training.checkpoints import Checkpoints
 
-from helpers import tree_digest
+from helpers import lock_folder, tree_digest
 
 TINY_RELU = ["--recipe", "tiny", "--hidden-units", "8", "--steps", "100", "--checkpoint-every", "50", "--quiet"]
 
@@ -177,8 +180,11 @@ def _run(small, directory, resume=False, on_chunk=None):
     recipe, data, val = small
     state = relu_net.init_state(relu_net.init_heads(data, recipe, jax.random.PRNGKey(1)), recipe)
     ckpt = Checkpoints(directory, {"config": dataclasses.asdict(recipe)}, max_to_keep=3, resume=resume)
-    return loop.train(relu_net.Trainer(recipe, data, val), state, jax.random.PRNGKey(2), checkpoints=ckpt,
-                      progress=False, on_chunk=on_chunk)
+    try:
+        return loop.train(relu_net.Trainer(recipe, data, val), state, jax.random.PRNGKey(2), checkpoints=ckpt,
+                          progress=False, on_chunk=on_chunk)
+    finally:
+        ckpt.close()
 
 
 def _kill_at(step):
@@ -193,6 +199,7 @@ CORRUPTIONS = ["truncate_data", "truncate_manifest", "truncate_metadata", "zero_
                "zero_metadata"]
 
 
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")  # tensorstore's closed-loop reads
 @pytest.mark.parametrize("how", CORRUPTIONS)
 def test_corrupt_newest_checkpoint_falls_back_to_an_intact_one(small, tmp_path, how):
     whole = _run(small, tmp_path / "whole")
@@ -212,6 +219,81 @@ def test_corrupt_newest_checkpoint_falls_back_to_an_intact_one(small, tmp_path, 
     assert resumed.resumed_from == 50
     for a, b in zip(jax.tree.leaves(whole.best_params), jax.tree.leaves(resumed.best_params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _cli(argv, driver=None) -> tuple[int, list[str]]:
+    """``helijax ARGV`` in a fresh interpreter (``driver``: Python code that runs it): ``-> (exit code, stderr
+    lines)``, everything written to stderr, by orbax's and tensorstore's threads and at exit too."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    code = ["-m", "helijax.cli"] if driver is None else ["-c", driver]
+    out = subprocess.run([sys.executable, *code, *map(str, argv)], env=env, cwd=root, capture_output=True,
+                         text=True, timeout=600)
+    return out.returncode, out.stderr.strip().splitlines()
+
+
+def test_resume_over_a_corrupt_manifest_prints_only_helijax_lines(data_dir, relu_run, tmp_path):
+    """Before: the one warning came among tensorstore's 'Event loop is closed' tracebacks (and orbax's absl logs)."""
+    run = tmp_path / "run"
+    shutil.copytree(relu_run, run)
+    for f in (run / "checkpoints" / "100").rglob("manifest.ocdbt"):
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    rc, err = _cli(["fit", "relu-net", "--data", data_dir, "--out", run, *TINY_RELU, "--resume"])
+    assert rc == 0 and err, err
+    assert re.fullmatch(rf"helijax: warning: {re.escape(str(run / 'checkpoints'))}: newest checkpoint unreadable "
+                        r"\(step 100 \(ValueError: .*\)\); resuming from step 50 and removing the unreadable ones",
+                        err[0]), err
+    fit = json.loads((run / "model.json").read_text())["fit"]
+    assert err[1:-1] == [f"helijax fit: warning: {w}" for w in fit["warnings"]], err  # the fit's own, as recorded
+    assert re.fullmatch(r"helijax fit: warning: no validation rollouts \(.*\)", err[-1]), err  # toy parts are 4 s
+    with np.load(relu_run / "params.npz") as whole, np.load(run / "params.npz") as resumed:
+        assert sorted(whole) == sorted(resumed)
+        for k in whole:
+            np.testing.assert_array_equal(resumed[k], whole[k])
+
+
+# The run's checkpoint folder turns read-only right after its first checkpoint (step 50).
+_LOCKED_AFTER_FIRST_SAVE = f"""
+import sys
+sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})
+from helijax import cli
+from helijax.training.checkpoints import Checkpoints
+from helpers import lock_folder
+save = Checkpoints.save
+
+def save_then_lock(self, *args):
+    save(self, *args)
+    lock_folder(self.directory, True)
+
+Checkpoints.save = save_then_lock
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+def test_a_checkpoint_folder_made_read_only_mid_run_is_one_line(data_dir, tmp_path):
+    """Before: orbax's "coroutine '_async_serialize_shardings' was never awaited" and its source line came first."""
+    probe = tmp_path / "probe"
+    probe.mkdir()
+    try:
+        lock_folder(probe, True)
+    except (OSError, subprocess.CalledProcessError) as e:
+        pytest.skip(f"cannot make a folder read-only here ({e})")
+    try:
+        with pytest.raises(PermissionError):
+            (probe / "f").mkdir()
+    finally:
+        lock_folder(probe, False)
+    run = tmp_path / "run"
+    try:
+        rc, err = _cli(["fit", "relu-net", "--data", data_dir, "--out", run, *TINY_RELU], _LOCKED_AFTER_FIRST_SAVE)
+    finally:
+        if (run / "checkpoints").exists():
+            lock_folder(run / "checkpoints", False)
+    assert rc == 2 and len(err) == 1, err
+    assert re.fullmatch(rf"helijax fit: error: {re.escape(str(run / 'checkpoints'))}: cannot write checkpoint step "
+                        r"100 \(PermissionError: (Permission denied|Operation not permitted)\); the last intact "
+                        r"checkpoint, step 50, is kept; make the folder writable and rerun with --resume", err[0]), err
+    assert sorted(os.listdir(run / "checkpoints")) == ["50", "run.json"]
 
 
 def test_history_is_saved_with_its_checkpoint(small, tmp_path):

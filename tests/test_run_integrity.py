@@ -2,9 +2,12 @@
 file it did not create. Each CLI case asserts the exit code, the one line on stderr, and that the files already
 there are unchanged."""
 
+import asyncio
 import json
 import os
 import shutil
+import sys
+import types
 import zipfile
 
 import numpy as np
@@ -371,3 +374,30 @@ def test_resume_over_an_empty_manifest_falls_back_quietly(tmp_path, capfd):
     ckpt.close()
     assert step == 50 and history == [50] and np.all(np.asarray(tree["w"]) == 50)
     assert "Traceback" not in capfd.readouterr().err
+
+
+def _unraisable(error: BaseException):
+    return types.SimpleNamespace(exc_type=type(error), exc_value=error, exc_traceback=error.__traceback__,
+                                 err_msg=None, object=None)
+
+
+def test_a_resume_drops_only_tensorstore_reads_on_a_closed_loop_until_closed(tmp_path, monkeypatch):
+    """After a failed restore, tensorstore's late reads post to orbax's closed loop, reported from its threads
+    as unraisable errors at any time; exactly those are dropped while the checkpoints are open."""
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    ckpt = Checkpoints(tmp_path, {"model": "relu-net"}, max_to_keep=3, resume=False)
+    ckpt.save(50, {"w": np.zeros(2, np.float32)}, [50])
+    ckpt.close()
+    ckpt = Checkpoints(tmp_path, {"model": "relu-net"}, max_to_keep=3, resume=True)
+    ckpt.restore({"w": np.zeros(2, np.float32)})
+    loop = asyncio.new_event_loop()
+    loop.close()
+    with pytest.raises(RuntimeError, match="Event loop is closed") as closed:
+        loop.call_soon_threadsafe(print)
+    other = _unraisable(RuntimeError("Event loop is closed"))  # raised elsewhere: not tensorstore's
+    sys.unraisablehook(_unraisable(closed.value))
+    sys.unraisablehook(other)
+    assert seen == [other]
+    ckpt.close()
+    assert sys.unraisablehook == seen.append
