@@ -167,6 +167,8 @@ DF_FORMATS = {
     "RATE": (68, "Qffffffffffff", "TimeUS,RDes,R,ROut,PDes,P,POut,YDes,Y,YOut,ADes,A,AOut"),
     "RCIN": (69, "QHHHHHHHHHHHHHH", "TimeUS,C1,C2,C3,C4,C5,C6,C7,C8,C9,C10,C11,C12,C13,C14"),
     "IMU": (70, "QBffffffIIfBBHH", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ,EG,EA,T,GH,AH,GHz,AHz"),
+    # ArduPilot before 3.6: the first EKF's message, XKF1's fields without the core C
+    "EKF1": (71, "QccCfffffffccce", "TimeUS,Roll,Pitch,Yaw,VN,VE,VD,dPD,PN,PE,PD,GX,GY,GZ,OH"),
 }
 
 
@@ -218,13 +220,15 @@ def pwm_of(u_T, lo, trim, hi, reversed_=False, kind="angle"):
 
 def write_dataflash(path, fl: Flight, *, params: dict | None = None, rcmap=(1, 2, 3, 4), every: dict | None = None,
                     attitude: str = "XKQ", heli: bool = True, extra: bytes = b"", truncate: int = 0,
-                    cores=(0,), imu: bool = False, omit=(), write_params: bool = True, edit=None) -> None:
+                    cores=(0,), imu: bool = False, omit=(), write_params: bool = True, edit=None,
+                    ekf: str = "XKF1") -> None:
     """Write ``fl`` as a DataFlash log: FMT, PARM (RC calibration, RCMAP), then the data messages in time order.
 
     ``fl.u`` columns are roll, pitch, yaw in [-1, 1] and collective in [-1, 1]; they are written as RCIN
     PWM on the channels ``rcmap`` (roll, pitch, throttle, yaw) names. ``every[name] = k`` writes that message
     on every k-th sample only; ``omit`` leaves messages out; ``edit(name, columns)`` may change a message's
     columns before they are packed. ``truncate`` cuts that many bytes off the end; ``extra`` is appended first.
+    ``ekf`` names the position and velocity message (``EKF1``: older ArduPilot, no core field).
     """
     params = dict(params or {})
     w = DataFlashWriter()
@@ -252,7 +256,7 @@ def write_dataflash(path, fl: Flight, *, params: dict | None = None, rcmap=(1, 2
     for c in cores:
         if attitude == "XKQ":
             add("XKQ", {"TimeUS": t_us, "C": np.full(len(t_us), c), **{f"Q{i + 1}": fl.q[:, i] for i in range(4)}})
-        add("XKF1", {"TimeUS": t_us, "C": np.full(len(t_us), c), "Roll": euler[:, 0], "Pitch": euler[:, 1],
+        add(ekf, {"TimeUS": t_us, "C": np.full(len(t_us), c), "Roll": euler[:, 0], "Pitch": euler[:, 1],
                      "Yaw": np.mod(euler[:, 2], 360.0), "VN": v_ned[:, 0], "VE": v_ned[:, 1], "VD": v_ned[:, 2],
                      "PN": fl.r[:, 0], "PE": fl.r[:, 1], "PD": fl.r[:, 2]})
     wd = np.degrees(fl.w)
@@ -297,7 +301,7 @@ def interleave(rows) -> bytes:
 
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
-ULOG_TYPES = {"uint64_t": "<u8", "float": "<f4", "bool": "u1", "uint8_t": "u1", "int32_t": "<i4"}
+ULOG_TYPES = {"uint64_t": "<u8", "float": "<f4", "bool": "u1", "uint8_t": "u1", "uint16_t": "<u2", "int32_t": "<i4"}
 
 
 def _ulog_msg(kind: str, payload: bytes) -> bytes:
@@ -328,7 +332,16 @@ ULOG_TOPICS = {
                                 ("float", "pitch"), ("float", "yaw"), ("float", "throttle"), ("bool", "valid")],
     "vehicle_torque_setpoint": [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[3]", "xyz")],
     "vehicle_thrust_setpoint": [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[3]", "xyz")],
+    "vehicle_status": [("uint64_t", "timestamp"), ("uint8_t", "arming_state")],
+    # the layouts of older PX4 (before v1.11 / v1.14) and the other sources of rates and controls
+    "actuator_controls_0": [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[8]", "control")],
+    "sensor_combined": [("uint64_t", "timestamp"), ("float[3]", "gyro_rad")],
+    "input_rc": [("uint64_t", "timestamp"), ("uint16_t[18]", "values"), ("bool", "rc_lost")],
+    "actuator_motors": [("uint64_t", "timestamp"), ("uint64_t", "timestamp_sample"), ("float[12]", "control")],
 }
+# vehicle_attitude before PX4 v1.11: the body rates ride along with q, and there is no timestamp_sample
+ULOG_OLD_ATTITUDE = [("uint64_t", "timestamp"), ("float", "rollspeed"), ("float", "pitchspeed"),
+                     ("float", "yawspeed"), ("float[4]", "q")]
 
 
 def ulog_data(fl: Flight, controls: str = "manual") -> dict:
@@ -351,6 +364,33 @@ def ulog_data(fl: Flight, controls: str = "manual") -> dict:
         out["vehicle_torque_setpoint"] = {"timestamp": t_us, "timestamp_sample": t_us - 2000, "xyz": fl.u[:, :3]}
         out["vehicle_thrust_setpoint"] = {"timestamp": t_us, "timestamp_sample": t_us - 2000, "xyz": fl.u[:, 3:6]}
     return out
+
+
+def ulog_old_layout(data: dict, fl: Flight) -> dict:
+    """``data`` (:func:`ulog_data`, setpoint controls) as older PX4 logs it: rates in vehicle_attitude, the
+    controller's outputs in actuator_controls_0 (torques, then the throttle -thrust_z), and the vehicle armed.
+
+    Write it with ``topics={"vehicle_attitude": ULOG_OLD_ATTITUDE}``.
+    """
+    out = {k: v for k, v in data.items() if k not in ("vehicle_angular_velocity", "vehicle_torque_setpoint",
+                                                      "vehicle_thrust_setpoint")}
+    att = data["vehicle_attitude"]
+    out["vehicle_attitude"] = {"timestamp": att["timestamp_sample"], "q": att["q"], "rollspeed": fl.w[:, 0],
+                               "pitchspeed": fl.w[:, 1], "yawspeed": fl.w[:, 2]}
+    t_us = data["vehicle_torque_setpoint"]["timestamp"]
+    control = np.zeros((len(t_us), 8))
+    control[:, :3], control[:, 3] = fl.u[:, :3], -fl.u[:, 5]
+    out["actuator_controls_0"] = {"timestamp": t_us, "timestamp_sample": t_us, "control": control}
+    out["vehicle_status"] = armed_status(t_us)
+    return out
+
+
+def armed_status(t_us, armed: bool = True) -> dict:
+    """vehicle_status at 2 Hz over ``t_us``: arming_state 2 (ARMED) from the second sample on, or 1 throughout."""
+    t = np.asarray(t_us)[::50]
+    state = np.full(len(t), 1, np.uint8)
+    state[1:] = 2 if armed else 1
+    return {"timestamp": t, "arming_state": state}
 
 
 def write_ulog(path, data: dict, *, topics=None, extra: bytes = b"", truncate: int = 0, dropout_after: int = -1,
