@@ -28,7 +28,7 @@ REPLAN ?=
 RELU_RUN ?= $(if $(REPORT_RUNS),$(wildcard $(REPORT_RUNS)/relu-net))
 
 .DEFAULT_GOAL := help
-.PHONY: help setup test lint bench reproduce simulate sweep-hidden-units sweep-horizon ablate-init sweep-depth generality mpc clean
+.PHONY: help setup test lint bench reproduce simulate sweep-hidden-units sweep-horizon ablate-init sweep-depth generality mpc mpc-diagnosis clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -71,6 +71,10 @@ generality: ## beyond the paper: every model and the generic MLP on each airfram
 mpc: ## MPC in the loop, full aerobatic task set (RUNS=, TASK=, REPLAN=) -> OUT/mpc-<config>-seed<S>/
 	@test -n "$(RUNS)" || { echo "make mpc: no RUNS and no make reproduce report under $(OUT)/ for CONFIG=$(CONFIG); run make reproduce first or pass RUNS=\"run ...\"" >&2; exit 2; }
 	$(VENV)/bin/helijax mpc $(RUNS) --config $(CONFIG) --seed $(SEED) --out $(OUT)/mpc-$(CONFIG)-seed$(SEED) $(if $(TASK),--task $(TASK)) $(if $(REPLAN),--replan-hz $(REPLAN)) $(if $(OVERWRITE),--overwrite)
+
+mpc-diagnosis: ## why MPC loses flights: each model's stick rates against its data, its f along a lost flight (RUNS=) -> OUT/mpc-diagnosis-seed<S>/
+	@test -n "$(RUNS)" || { echo "make mpc-diagnosis: no RUNS and no make reproduce report under $(OUT)/ for CONFIG=$(CONFIG); run make reproduce first or pass RUNS=\"run ...\"" >&2; exit 2; }
+	$(PY) -m experiments.mpc_diagnosis $(RUNS) --seed $(SEED) --out $(OUT)/mpc-diagnosis-seed$(SEED) $(if $(OVERWRITE),--overwrite)
 
 clean: ## remove generated data, runs, reports and benchmark results
 	rm -rf data runs reports bench .pytest_cache

@@ -594,6 +594,33 @@ class MpcSolver:
     beta2: float = 0.99  # Adam's second-moment decay
 
 
+MPC_STICK_GUARDS = ("box", "data")
+
+
+@dataclasses.dataclass(frozen=True)
+class MpcGuard:
+    """What keeps the controller inside its model's data (:mod:`helijax.mpc.guards`); the defaults guard nothing.
+
+    On test data, which lies inside the training data's range, none of these changes a
+    one-step or free-run score: they act in the controller's copy of the model only.
+    """
+
+    sticks: str = "box"  # "box": the simulator's [−1, 1] | "data": each stick within its range in the training split
+    stick_rate: bool = False  # limit each stick's |u̇| to its largest in the training split (quantile below)
+    rate_quantile: float = 1.0  # the quantile of |u̇| on train that bounds the rate (1: the largest)
+    clamp_inputs: bool = False  # clip every window feature (v, ω, u, u̇) to its training range before the model
+
+    def validate(self) -> "MpcGuard":
+        _choice("MPC stick guard", self.sticks, MPC_STICK_GUARDS)
+        if not 0.0 < self.rate_quantile <= 1.0:
+            raise HelijaxError(f"MPC stick-rate quantile must lie in (0, 1] (got {self.rate_quantile})")
+        return self
+
+    @property
+    def any(self) -> bool:
+        return self.sticks != "box" or self.stick_rate or self.clamp_inputs
+
+
 @dataclasses.dataclass(frozen=True)
 class MpcEnvelope:
     """Where a closed-loop flight counts as lost ("left the envelope"); it is stopped there.
@@ -664,6 +691,7 @@ class MpcConfig:
     cost: MpcCost = MpcCost()
     solver: MpcSolver = MpcSolver()
     envelope: MpcEnvelope = MpcEnvelope()
+    guard: MpcGuard = MpcGuard()  # what keeps each model's controller inside its data (helijax.mpc.guards)
     warmup_s: float = 3.0  # s, the reference pilot's flight before t = 0 (a data part's warm-up)
     observe: str = "estimate"  # what every controller sees: "estimate" (the onboard EKF's, as the data's pilot)
     # or "truth" (the exact state: an ablation, not a deployable controller)
@@ -684,6 +712,7 @@ class MpcConfig:
         _positive_finite("MPC horizon", self.solver.horizon_s)
         _positive_finite("MPC replanning rate", self.solver.replan_hz)
         _positive_finite("MPC learning rate", self.solver.learning_rate)
+        self.guard.validate()
         if not (math.isfinite(self.warmup_s) and self.warmup_s >= 0):
             raise HelijaxError(f"MPC warm-up must be finite and ≥ 0 (got {self.warmup_s})")
         if not 0.0 < self.confidence < 1.0:
@@ -720,9 +749,10 @@ def full_mpc(config: MpcConfig) -> MpcConfig:
 
 
 def tiny_mpc() -> MpcConfig:
-    """Seconds-sized MPC for CI: one 1 s hold in gusts, 2 seeds, a 0.3 s horizon; reproduce flies quadratic-lag."""
+    """Seconds-sized MPC for CI: one 1 s hold in gusts, 2 seeds, a 0.3 s horizon, no guard; reproduce flies
+    quadratic-lag (tests/test_mpc_guards.py flies the guards)."""
     return MpcConfig(tasks=(MpcTask("hover", "hold", seconds=1.0, gust_scale=2.0),), seeds=2,
-                     models=("quadratic-lag",), ideal=False, warmup_s=0.5, timing_repeats=3,
+                     models=("quadratic-lag",), ideal=False, warmup_s=0.5, timing_repeats=3, guard=MpcGuard(),
                      solver=MpcSolver(horizon_s=0.3, replan_hz=50.0, iterations=2, first_iterations=20,
                                       learning_rate=0.015))
 

@@ -210,6 +210,14 @@ def load_exported(path) -> ExportedModel:
 # ----------------------------------------------------------------------------- relu-net compressed for control
 
 
+RELU_NETS = ("relu-net", "relu-net-ms")  # the same model (Eq. 6-8), fitted one step ahead or K-step tuned
+
+
+def fitted_relu_net(model: Model) -> bool:
+    """``model`` is relu-net's six heads on a closed-form base, however it was fitted."""
+    return model.name in RELU_NETS
+
+
 def compress(model: Model, prepared, config=None) -> tuple[Model, Any]:
     """relu-net with its heads compressed (:mod:`helijax.models.relu_compress`): ``-> (model, choice)``.
 
@@ -218,7 +226,7 @@ def compress(model: Model, prepared, config=None) -> tuple[Model, Any]:
     never read). The result predicts, steps and rolls out like ``model`` (same
     name, window and controls) at a fraction of the cost per sample.
     """
-    if model.name != "relu-net":
-        raise HelijaxError(f"only relu-net can be compressed (got {model.name})")
+    if not fitted_relu_net(model):
+        raise HelijaxError(f"only relu-net (and relu-net-ms) can be compressed (got {model.name})")
     cparams, choice = relu_compress.choose(model.params, prepared, (config or ReluCompressConfig()).validate())
     return dataclasses.replace(model, params=cparams, predict_window=relu_compress.predict_window), choice

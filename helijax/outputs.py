@@ -37,6 +37,7 @@ MARKERS = {
     "sweep": "sweep.json",  # an experiment script's result
     "rollout": "rollout.json",  # helijax rollout --out
     "mpc": "mpc.json",  # helijax mpc --out
+    "mpc-diagnosis": "diagnosis.json",  # experiments/mpc_diagnosis.py (make mpc-diagnosis)
     "logs": "logs.json",  # helijax simulate --format stanford: flight logs in the Stanford layout
     "bench": "bench.json",  # make bench (experiments/bench.py)
 }

@@ -823,3 +823,48 @@ def time_to_accuracy(result: Mapping, path) -> Path:
     ax.set_title("fit time against data size")
     _style_axes(ax)
     return _save(fig, path)
+
+
+def mpc_diagnosis(panels: Mapping[str, Mapping], path, component: str = "fv_z",
+                  title: str = "One MPC flight: f against f̃, and stick rates") -> Path:
+    """Per row, one flight: the model's ``component`` against f̃ of the true states (top), |u̇| per stick (bottom).
+
+    ``panels`` maps a row to ``t`` ``[T]`` and ``f_hat``, ``f_true`` ``[T, 6]`` (the model on windows of the
+    true flight), ``rate_t`` ``[N]`` and ``rates`` ``[N, C]`` (|u̇| flown), ``data_rate`` ``[C]`` (the largest
+    |u̇| of the model's training data), ``controls`` (C names) and ``lost_s`` (s, None if it stayed inside),
+    as ``experiments/mpc_diagnosis.py`` builds them.
+    """
+    if len(panels) == 0:
+        raise ValueError("mpc_diagnosis: no rows given")
+    c = F_NAMES.index(component)
+    fig = _figure(4.8 * len(panels), 6.5)
+    axes = np.asarray(fig.subplots(2, len(panels), squeeze=False, sharex="col"))
+    stick_colours = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9")
+    for col, (row, p) in enumerate(panels.items()):
+        top, bottom = axes[0, col], axes[1, col]
+        t = _finite(f"{row} t", p["t"])
+        f_hat = _finite(f"{row} f_hat", p["f_hat"], ndim=2)
+        f_true = _finite(f"{row} f_true", p["f_true"], ndim=2)
+        top.plot(t, f_true[:, c], color=OBSERVED_COLOUR, linewidth=0.8, label="f̃ of the true flight")
+        top.plot(t, f_hat[:, c], color=_mpc_colour(row), linewidth=1.0, label="the model's f")
+        top.set_ylabel(f"{_component_label(component)}")
+        top.set_title(display_name(row) + ("" if p["lost_s"] is None else f" (lost at {p['lost_s']:.1f} s)"))
+        rates = _finite(f"{row} rates", p["rates"], ndim=2)
+        rate_t = _finite(f"{row} rate_t", p["rate_t"])
+        if rates.shape[0] != rate_t.shape[0]:
+            raise ValueError(f"{row}: {rates.shape[0]} rows of stick rates but {rate_t.shape[0]} times")
+        for k, name in enumerate(p["controls"]):
+            colour = stick_colours[k % len(stick_colours)]
+            bottom.plot(rate_t, rates[:, k], color=colour, linewidth=0.8, label=f"|u̇| {name}")
+            bottom.axhline(float(p["data_rate"][k]), color=colour, linestyle="--", linewidth=0.8)
+        bottom.set_yscale("log")
+        bottom.set_xlabel("time (s)")
+        bottom.set_ylabel("|u̇| (1/s); dashed: the data's largest")
+        for ax in (top, bottom):
+            if p["lost_s"] is not None:
+                ax.axvline(p["lost_s"], color="black", linewidth=0.6, linestyle=":")
+            _style_axes(ax)
+    for ax in axes[:, 0]:
+        ax.legend(fontsize=7, frameon=False)
+    fig.suptitle(title, fontsize=12)
+    return _save(fig, path)

@@ -72,6 +72,27 @@ def relu_against_mlp(metrics: dict) -> list[str]:
     return out
 
 
+def which_to_fly(metrics: dict, block: dict | None) -> list[str]:
+    """The headline's model table: one step, the 2 s free run and MPC in the loop, one row per flown model."""
+    rows = (block or {}).get("rows") or {}
+    flown = [m for m in rows if rows[m].get("kind") == "model" and m in metrics]
+    if not flown:
+        return []
+    out = ["", f"Which model to fly: one step ahead, {GOAL_HORIZON} s into a free run, and as the model of MPC in the "
+           f"loop ({', '.join(block['tasks'])}, {block['seeds']} flights each; cost: geometric mean over the tasks):",
+           "", f"| model | one-step RMS overall | f_v | @{GOAL_HORIZON} s: pos [m] / v [m/s] / att [°] | MPC cost | "
+           "flights lost |", "|---|---:|---:|---:|---:|---:|"]
+    for m in sorted(flown, key=lambda r: rows[r]["all"][0]):
+        e, r = metrics[m], rows[m]
+        b = (e.get("rollout") or {}).get("horizons", {}).get(GOAL_HORIZON)
+        free = text.DASH if b is None else f"{_f(b['position'])} / {_f(b['v'])} / {_f(b['attitude'], 1)}"
+        lost = sum(t["left_envelope"] for t in r["tasks"].values())
+        total = sum(t["flights"] for t in r["tasks"].values())
+        out.append(f"| {title(m)} | {_f(e['rms']['overall'], 3)} | {_f(evaluation.group_rms(e['rms']), 3)} | {free} "
+                   f"| {_f(r['all'][0])} | {lost} / {total} |")
+    return out
+
+
 def _horizons(metrics: dict) -> list[str]:
     rolled = [e["rollout"] for e in metrics.values() if "rollout" in e]
     return list(rolled[0]["horizons"]) if rolled else []
@@ -360,6 +381,21 @@ def fine_tune_lines(summary: dict) -> list[str]:
             f"the one-step start's; the start scores 1): {_f(score, 3)}; saved: {ms['kept']}."]
 
 
+def guard_lines(guard: dict) -> list[str]:
+    """What keeps each model's controller inside its training data (`helijax.mpc.guards`), as a sentence."""
+    parts = []
+    if guard.get("stick_rate"):
+        q = guard.get("rate_quantile", 1.0)
+        parts.append("each stick's |u̇| at most its " + ("largest" if q >= 1.0 else f"{q:g} quantile") + " there")
+    if guard.get("sticks") == "data":
+        parts.append("each stick within its range there")
+    if guard.get("clamp_inputs"):
+        parts.append("the model reading every window feature clipped to its range there")
+    words = "; ".join(parts) if parts else "none (the stick box [−1, 1] only)"
+    return [f"Guard, from each model's training split: {words} (`mpc.guard`, `helijax.mpc.guards`). The last "
+            "column is the share of control steps with some |u̇| above the largest of the model's data.", ""]
+
+
 def free_run_training_lines(config: dict) -> list[str]:
     """How the MLP and relu-deep were trained for the free run (issue 33's "same treatment"), when they were."""
     out = []
@@ -408,6 +444,7 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
         "",
         *headline(metrics, paper),
         *relu_against_mlp(metrics),
+        *which_to_fly(metrics, summary.get("mpc")),
         "",
         *_scoreboard_section(metrics),
         *ordering(metrics),
@@ -471,6 +508,7 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
                   "plans with "
                   "the simulator's own dynamics and true hidden states (an oracle), less the servo deadbands and "
                   "linkage backlash, whose zero gradient would stall gradient shooting.", "",
+                  *guard_lines(cfg.get("mpc", {}).get("guard") or {}),
                   *mpc.mpc_table(block), "", *mpc.ranking_lines(block), "", f"![MPC]({figs.get('mpc', '')})", ""]
     runs = summary.get("runs", {})
     if runs:

@@ -35,8 +35,9 @@ from helijax import evaluation, features, models, mpc, outputs, plots, report, r
 from helijax.configs import ReluMultistepRecipe, StudyConfig
 from helijax.data import pipeline
 from helijax.dynamics import F_NAMES
-from helijax.fitted import compress
+from helijax.fitted import compress, fitted_relu_net
 from helijax.models import base_choice, linear, predict_split, relu
+from helijax.mpc import guards
 from helijax.overrides import digest as overrides_digest
 from helijax.sim import cache
 from helijax.training import multistep
@@ -330,9 +331,11 @@ def fly_models(prepared, config: StudyConfig, res: Results, seed: int, progress:
     """The report's MPC table: each of ``config.mpc.models`` steering the simulator (``helijax.mpc``)."""
     fitted = {m: res.fitted[m] for m in config.mpc.models if m in res.fitted}
     models_ = mpc.models_from_fitted(fitted, prepared.rate_hz, prepared.num_lags, prepared.control_names)
-    if config.mpc.relu_compressed and "relu-net" in models_:  # the real-time controller's relu-net (make bench)
-        models_["relu-net"], _ = compress(models_["relu-net"], prepared, config.mpc.relu_compress)
-    return mpc.evaluate_models(models_, config.mpc, seed=seed, progress=progress)
+    for m, model in models_.items():  # the real-time controller's relu-net (make bench)
+        if config.mpc.relu_compressed and fitted_relu_net(model):
+            models_[m], _ = compress(model, prepared, config.mpc.relu_compress)
+    rng = guards.data_range(prepared.splits["train"], config.mpc.guard)  # every model's data is the study's
+    return mpc.evaluate_models(models_, config.mpc, seed=seed, progress=progress, ranges=dict.fromkeys(models_, rng))
 
 
 def rollouts(prepared, config: StudyConfig, res: Results) -> dict:

@@ -148,7 +148,7 @@ def test_compressed_model_rolls_out_and_differentiates_under_jit_and_vmap(compre
 
 
 def test_only_relu_net_compresses(prepared, relu_model):
-    with pytest.raises(HelijaxError, match=r"only relu-net can be compressed \(got mlp\)"):
+    with pytest.raises(HelijaxError, match=r"only relu-net \(and relu-net-ms\) can be compressed \(got mlp\)"):
         fitted.compress(dataclasses.replace(relu_model, name="mlp"), prepared)
     with pytest.raises(HelijaxError, match=r"relu compression ranks must be positive integers \(got \(0,\)\)"):
         configs.ReluCompressConfig(ranks=(0,)).validate()

@@ -178,3 +178,26 @@ def test_report_says_how_the_mlp_and_relu_deep_were_trained_for_the_free_run():
     assert report.free_run_training_lines({"mlp": {"state_noise": 0.0}, "deep": {"base": "quadratic-lag"}}) == []
     lines = report.free_run_training_lines({"mlp": {"state_noise": 0.03}, "deep": {"base": "auto"}})
     assert len(lines) == 2 and "noise of 0.03 × that channel's std" in lines[0] and "`auto` base" in lines[1]
+
+
+def test_report_says_which_mpc_guard_flew():
+    assert "none (the stick box [−1, 1] only)" in report.guard_lines({"sticks": "box"})[0]
+    words = report.guard_lines({"stick_rate": True, "rate_quantile": 1.0, "clamp_inputs": True})[0]
+    assert "|u̇| at most its largest there; the model reading every window feature clipped" in words
+
+
+def test_the_headline_says_which_model_to_fly_in_the_order_of_mpc_cost():
+    rms = {"fv_x": 3.0, "fv_y": 0.0, "fv_z": 0.0, "fw_x": 1.0, "fw_y": 1.0, "fw_z": 1.0, "overall": 1.5}
+    roll = {"rollout": {"horizons": {"2": {"position": 1.0, "v": 2.0, "attitude": 9.5}}}}
+    metrics = {"linear-accel": {"rms": rms, **roll}, "mlp": {"rms": dict(rms, overall=0.9)}}
+    task = {"left_envelope": 1, "flights": 4}
+    block = {"tasks": ["flips", "funnel"], "seeds": 4, "rows": {
+        "zero-stick": {"kind": "baseline", "all": [99.0], "tasks": {}},
+        "linear-accel": {"kind": "model", "all": [6.4], "tasks": {"flips": task, "funnel": task}},
+        "mlp": {"kind": "model", "all": [0.43], "tasks": {"flips": dict(task, left_envelope=0),
+                                                         "funnel": dict(task, left_envelope=0)}}}}
+    lines = report.which_to_fly(metrics, block)
+    rows = [line for line in lines if line.startswith("| ") and "---" not in line][1:]
+    assert len(rows) == 2 and rows[0].startswith(f"| {report.title('mlp')} | 0.900 |")
+    assert rows[1] == f"| {report.title('linear-accel')} | 1.500 | 1.732 | 1.00 / 2.00 / 9.5 | 6.40 | 2 / 8 |"
+    assert "–" in rows[0] and report.which_to_fly(metrics, None) == []

@@ -18,7 +18,9 @@ import os
 
 from helijax import configs, mpc, outputs, plots, runs
 from helijax.commands.common import nonnegative_int, positive_int, prepared_for
-from helijax.fitted import compress, load_model
+from helijax.errors import HelijaxError
+from helijax.fitted import compress, fitted_relu_net, load_model
+from helijax.mpc import guards
 
 
 def register(sub):
@@ -35,6 +37,11 @@ def register(sub):
                    help="solves per second, 50 (every control step) or 10 (default: the config's)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of every flight's draws")
     p.add_argument("--no-ideal", action="store_true", help="leave out the ideal controller (the simulator as model)")
+    p.add_argument("--guard", nargs="+", default=None, choices=GUARDS, metavar="GUARD",
+                   help="keep each controller inside its model's training data: sticks (each stick within its "
+                        "range there), rate (each stick's |du/dt| at most its largest there), clamp (the model "
+                        "reads every window feature clipped to its range there); none: no guard (default: the "
+                        "config's)")
     p.add_argument("--relu-uncompressed", action="store_true",
                    help="fly relu-net with its full heads (default: compressed for real time, from its run's data)")
     p.add_argument("--out", default=None, help="directory to write mpc.json, mpc.md and mpc.png")
@@ -55,35 +62,70 @@ def mpc_config(args) -> configs.MpcConfig:
         config = dataclasses.replace(config, ideal=False)
     if args.relu_uncompressed:
         config = dataclasses.replace(config, relu_compressed=False)
+    if args.guard is not None:
+        config = dataclasses.replace(config, guard=guard_of(args.guard))
     for name in args.task or ():
         config.task(name)
     return config.validate()
 
 
-def controller_model(run_dir, model, config: configs.MpcConfig):
-    """relu-net compressed for real time (``config.relu_compressed``) from the data its run records; else as is."""
-    if model.name != "relu-net" or not config.relu_compressed:
-        return model
+GUARDS = ("sticks", "rate", "clamp", "none")
+
+
+def guard_of(names) -> configs.MpcGuard:
+    """``--guard`` words as an :class:`~helijax.configs.MpcGuard` (``none`` alone: no guard)."""
+    if "none" in names and len(names) > 1:
+        raise HelijaxError(f"--guard none cannot be combined with {', '.join(n for n in names if n != 'none')}")
+    return configs.MpcGuard(sticks="data" if "sticks" in names else "box", stick_rate="rate" in names,
+                            clamp_inputs="clamp" in names)
+
+
+def run_data(run_dir, cache: dict | None = None):
+    """The data a run was fitted on, prepared as it was (shared through ``cache``), or None when it is not here."""
     meta = runs.read_meta(run_dir)
     data = (meta.get("data") or {}).get("path")
-    if not data or not os.path.isdir(data):
-        print(f"warning: {run_dir}: its dataset ({data}) is not here to compress relu-net; flying it uncompressed")
+    if not (data and os.path.isdir(data)):
+        return None
+    cache = {} if cache is None else cache
+    return prepared_for(meta, data, cache.setdefault(os.path.abspath(data), {}))
+
+
+def controller_model(run_dir, model, config: configs.MpcConfig, prepared=None):
+    """relu-net compressed for real time (``config.relu_compressed``) from the data its run records; else as is."""
+    if not fitted_relu_net(model) or not config.relu_compressed:
         return model
-    prepared = prepared_for(meta, data, {})
+    if prepared is None:
+        print(f"warning: {run_dir}: its dataset is not here to compress {model.name}; flying it uncompressed")
+        return model
     return compress(model, prepared, config.relu_compress)[0]
+
+
+def row_names(run_dirs) -> list[str]:
+    """A table row per run, named by its directory (``parent/name`` where two share a name)."""
+    parts = [os.path.normpath(os.path.abspath(r)).split(os.sep) for r in run_dirs]
+    names = [p[-1] for p in parts]
+    for depth in range(2, max(len(p) for p in parts) + 1):
+        if len(set(names)) == len(names):
+            break
+        names = [os.sep.join(p[-depth:]) if names.count(n) > 1 else n for p, n in zip(parts, names, strict=True)]
+    return names
 
 
 def run(args):
     config = mpc_config(args)
     if args.out:
         outputs.check_target(args.out, "mpc", overwrite=args.overwrite)
-    models = {}
-    for run_dir in args.runs:
-        model = controller_model(run_dir, load_model(run_dir), config)
-        key = model.name if model.name not in models else f"{model.name}@{os.path.basename(os.path.normpath(run_dir))}"
-        models[key] = model
+    models, ranges, cache = {}, {}, {}
+    for run_dir, row in zip(args.runs, row_names(args.runs), strict=True):
+        prepared = run_data(run_dir, cache)  # for relu-net's compression, the guards and the table's u̇ column
+        models[row] = controller_model(run_dir, load_model(run_dir), config, prepared)
+        if prepared is not None:
+            ranges[row] = guards.data_range(prepared.splits["train"], config.guard)
+        elif config.guard.any:
+            raise HelijaxError(f"{run_dir}: --guard needs the data the run was fitted on, which is not here "
+                               f"({(runs.read_meta(run_dir).get('data') or {}).get('path')})")
     block, flights = mpc.evaluate_models(models, config, seed=args.seed, task_names=args.task,
-                                         progress=not args.quiet)
+                                         progress=not args.quiet, ranges=ranges)
     table = "\n".join(mpc.mpc_table(block) + [""] + mpc.ranking_lines(block)) + "\n"
     print(table, end="")
     if args.out:

@@ -64,6 +64,7 @@ class Mpc:
     dt: float = struct.field(pytree_node=False)  # s, control interval
     cost: MpcCost = struct.field(pytree_node=False)
     solver: MpcSolver = struct.field(pytree_node=False)
+    bounds: controller.StickBounds | None = None  # where the plan may go (None: the stick box [−1, 1])
 
     def init(self, plant0, s0, u_trim_C, horizon: int):
         plan = jnp.tile(u_trim_C, (horizon, 1))
@@ -76,7 +77,7 @@ class Mpc:
         iters = jnp.where(first, self.solver.first_iterations, self.solver.iterations)
         problem = controller.Problem(ctx=ctx, s=s, u_last=u_last, ref=ref)
         plan, opt_state, j = controller.solve(self.dyn, problem, plan, opt_state, iters, self.u_trim, self.dt,
-                                              self.cost, self.solver)
+                                              self.cost, self.solver, self.bounds)
         return plan, (ctx, plan, opt_state, u_last), j
 
     def observe(self, pstate, s, u_C, plant_next):

@@ -5,7 +5,8 @@ t … t + T − 1). It rolls the plan out through its model (a learned
 :class:`~helijax.fitted.Model` via :class:`LearnedDynamics`, or the simulator
 itself), scores the predicted states against the task's reference with the
 stage cost below, takes ``iterations`` Adam steps on the plan with the gradient
-``∂J/∂u`` from ``jax.grad`` (projected back onto the stick box [−1, 1]), applies
+``∂J/∂u`` from ``jax.grad`` (projected back onto the stick box [−1, 1], or onto
+the box and stick rates of the model's data: :class:`StickBounds`), applies
 the plan's first control, and shifts the plan (and Adam's moments) by one step
 as the next solve's warm start. Replanning slower than the model rate (every
 ``replan`` control steps) flies the plan's first ``replan`` controls and shifts by
@@ -224,13 +225,56 @@ class Problem:
 jax.tree_util.register_dataclass(Problem, data_fields=["ctx", "s", "u_last", "ref"], meta_fields=[])
 
 
-def solve(dyn, problem: Problem, plan_TxC, opt_state, iterations, u_trim_C, dt, cost: MpcCost, solver: MpcSolver):
+# ----------------------------------------------------------------------------- where the sticks may go
+
+
+@struct.dataclass
+class StickBounds:
+    """The plan's feasible set: the box ``lo ≤ u ≤ hi`` per channel and, unless ``rate`` is None, ``|u̇| ≤ rate``.
+
+    The stick box [−1, 1] with no rate limit is the plain controller. Bounds from a
+    model's training data (:func:`helijax.mpc.guards.data_bounds`) keep the plan where
+    the model was fitted: a controller that may move a stick from −1 to 1 in one
+    step drives u̇ to 100/s at 50 Hz, where the pilot's data has a few per second.
+    """
+
+    lo: jnp.ndarray  # [C] stick units
+    hi: jnp.ndarray  # [C] stick units
+    rate: jnp.ndarray | None = None  # [C] 1/s, the largest |u̇| (backward difference at the model rate)
+
+
+def stick_box(num_controls: int) -> StickBounds:
+    """The simulator's stick box [−1, 1], no rate limit."""
+    return StickBounds(lo=-jnp.ones(num_controls), hi=jnp.ones(num_controls))
+
+
+def project(u_TxC, u_last_C, bounds: StickBounds, dt):
+    """The plan made feasible: clipped to the box, then each step's change cut to ``rate · dt`` (from ``u_last``).
+
+    Clipping each step toward its predecessor keeps the box (both ends lie in it), so one pass suffices.
+    """
+    u = jnp.clip(u_TxC, bounds.lo, bounds.hi)
+    if bounds.rate is None:
+        return u
+    step = bounds.rate * dt
+
+    def body(prev, uk):
+        uk = jnp.clip(uk, prev - step, prev + step)
+        return uk, uk
+
+    return jax.lax.scan(body, u_last_C, u)[1]
+
+
+def solve(dyn, problem: Problem, plan_TxC, opt_state, iterations, u_trim_C, dt, cost: MpcCost, solver: MpcSolver,
+          bounds: StickBounds | None = None):
     """``iterations`` projected Adam steps on J from the warm start ``plan_TxC``: ``-> (plan, opt_state, J)``.
 
     ``iterations`` may be traced (the first solve of an episode runs more). J is
     the cost of the plan before the last step (no extra rollout to score it).
+    Each step is projected onto ``bounds`` (default: the stick box).
     """
     opt = optimizer(solver)
+    bounds = stick_box(plan_TxC.shape[-1]) if bounds is None else bounds
 
     def j(u):
         return plan_cost(dyn, problem.ctx, problem.s, u, problem.u_last, u_trim_C, problem.ref, dt, cost)
@@ -241,6 +285,6 @@ def solve(dyn, problem: Problem, plan_TxC, opt_state, iterations, u_trim_C, dt, 
         # A non-finite gradient (a model driven far outside its data) leaves the plan where it is.
         g = jnp.where(jnp.all(jnp.isfinite(g)), g, 0.0)
         step, state = opt.update(g, state, u)
-        return jnp.clip(optax.apply_updates(u, step), -1.0, 1.0), state, value
+        return project(optax.apply_updates(u, step), problem.u_last, bounds, dt), state, value
 
     return jax.lax.fori_loop(0, iterations, body, (plan_TxC, opt_state, jnp.zeros((), plan_TxC.dtype)))

@@ -23,6 +23,8 @@ Student-t interval (``MpcConfig.confidence``):
   left           flights that left the envelope
   effort RMS     sqrt(mean_t |u − u_trim|²)                    stick units (flights inside)
   solve          ms per solve of one vehicle (batch 1), median, compile excluded
+  u̇ outside      share of control steps with a stick rate outside the model's training range
+                 (rows whose data is known; :mod:`helijax.mpc.diagnosis`)
 
 Axis legend: E flights (tasks × seeds), N control steps, C controls.
 """
@@ -42,7 +44,7 @@ from helijax import outputs, text
 from helijax.configs import MpcConfig
 from helijax.errors import HelijaxError
 from helijax.fitted import Model
-from helijax.mpc import closed_loop, controller, plant, tasks
+from helijax.mpc import closed_loop, controller, diagnosis, guards, plant, tasks
 
 IDEAL = "simulator (ideal)"
 NUM_STICKS = 4  # the simulator's aileron, elevator, rudder, collective
@@ -104,16 +106,20 @@ def make_batch(config: MpcConfig, rate_hz: float, seed: int, task_names=None) ->
                  vp=vp), [t.name for t in chosen]
 
 
-def policies(models: dict, config: MpcConfig, batch: Batch, ideal: bool | None = None) -> dict:
-    """Row name -> policy: the baselines, MPC with each model, and (if asked) the ideal controller."""
+def policies(models: dict, config: MpcConfig, batch: Batch, ideal: bool | None = None, ranges=None) -> dict:
+    """Row name -> policy: the baselines, MPC with each model, and (if asked) the ideal controller.
+
+    ``ranges`` maps a model's row to its training data's :class:`~helijax.mpc.guards.DataRange`, which
+    ``config.guard`` needs (the plain controller does not)."""
     dt = batch.setup.timing.control_dt
     out = {}
     for name in config.baselines:
         out[name] = closed_loop.FixedSticks(u=jnp.zeros(NUM_STICKS) if name == "zero-stick" else batch.u_trim)
     for name, model in models.items():
-        dyn = controller.LearnedDynamics(controller.controller_model(model, config.relu_matmul_dtype))
-        out[name] = closed_loop.Mpc(dyn=dyn, u_trim=batch.u_trim, dt=dt,
-                                    cost=config.cost, solver=config.solver)
+        copy, bounds = guards.guarded(controller.controller_model(model, config.relu_matmul_dtype),
+                                      (ranges or {}).get(name), config.guard)
+        out[name] = closed_loop.Mpc(dyn=controller.LearnedDynamics(copy), u_trim=batch.u_trim, dt=dt,
+                                    cost=config.cost, solver=config.solver, bounds=bounds)
     if config.ideal if ideal is None else ideal:
         ideal_dyn = plant.simulator_dynamics(dt, config.ideal_substeps)
         out[IDEAL] = closed_loop.Mpc(dyn=ideal_dyn, u_trim=batch.u_trim, dt=dt, cost=config.cost, solver=config.solver)
@@ -206,8 +212,8 @@ def check_models(models: dict) -> float:
 
 
 def evaluate_models(models: dict[str, Model], config: MpcConfig, *, seed: int = 0, task_names=None,
-                    ideal: bool | None = None, progress: bool = False) -> tuple[dict, dict]:
-    """Fly every row on every task: ``(block, flights)``.
+                    ideal: bool | None = None, progress: bool = False, ranges=None) -> tuple[dict, dict]:
+    """Fly every row on every task: ``(block, flights)`` (``ranges``: see :func:`policies`).
 
     ``block`` is JSON-able (``mpc.json``'s ``results``): per row, per task, the
     scores of :func:`task_scores`, each row's wall time, ms per solve and all-task
@@ -219,7 +225,7 @@ def evaluate_models(models: dict[str, Model], config: MpcConfig, *, seed: int = 
     t0 = time.perf_counter()
     batch, names = make_batch(config, rate, seed, task_names)
     setup_s = time.perf_counter() - t0
-    rows = policies(models, config, batch, ideal)
+    rows = policies(models, config, batch, ideal, ranges)
     block = {"tasks": names, "rate_hz": rate, "replan_hz": config.solver.replan_hz, "seed": seed,
              "seeds": config.seeds, "confidence": config.confidence, "seconds": batch.setup.steps / rate,
              "u_trim": np.asarray(batch.u_trim).tolist(), "setup_s": setup_s, "rows": {}}
@@ -232,11 +238,14 @@ def evaluate_models(models: dict[str, Model], config: MpcConfig, *, seed: int = 
         block["rows"][name] = {
             "kind": "baseline" if isinstance(policy, closed_loop.FixedSticks) else (
                 "ideal" if name == IDEAL else "model"),
+            "model": models[name].name if name in models else None,
             "wall_s": fl.wall_s,
             "solve_ms": solve_ms(policy, batch, config.timing_repeats),
             "tasks": {t: task_scores(fl, batch.task_E == k, u_trim, per, config.confidence)
                       for k, t in enumerate(names)},
         }
+        if name in (ranges or {}):  # where the controller took the model, against the model's data
+            block["rows"][name]["outside_data"] = diagnosis.outside_data(fl, u_trim, ranges[name])
     return outputs.jsonable(summarize(block)), flights
 
 
@@ -275,9 +284,11 @@ def ranking(block: dict) -> dict:
     out = {"order": models, "pairs": pairs}
     if IDEAL in rows and models:
         out["ideal_is_ceiling"] = all(rows[IDEAL]["all"][0] <= rows[m]["all"][0] for m in models)
-    if IDEAL in rows and BASELINE_LA in rows:
-        best = next((m for m in models if m != BASELINE_LA), None)
-        la, ideal = np.log(rows[BASELINE_LA]["all"][0]), np.log(rows[IDEAL]["all"][0])
+    # rows are named by run; the floor is the row that flies Linear Accel (an old block has no "model": its name)
+    la_row = next((r for r in models if rows[r].get("model", r) == BASELINE_LA), None)
+    if IDEAL in rows and la_row is not None:
+        best = next((m for m in models if m != la_row), None)
+        la, ideal = np.log(rows[la_row]["all"][0]), np.log(rows[IDEAL]["all"][0])
         if best is not None and la > ideal:
             out["best"] = best
             out["gap_closed"] = float((la - np.log(rows[best]["all"][0])) / (la - ideal))
@@ -294,9 +305,11 @@ def _ci(v, digits: int = 2) -> str:
 def mpc_table(block: dict) -> list[str]:
     """The MPC table as Markdown lines: one row per controller; per task cost, position and attitude with intervals."""
     names = block["tasks"]
+    outside = any("outside_data" in r for r in block["rows"].values())
     head = ("| controller | " + " | ".join(f"{t}: cost | {t}: pos RMS [m] | {t}: att RMS [deg] | {t}: left"
-                                          for t in names) + " | all tasks: cost | solve [ms] | wall [s] |")
-    out = [head, "|---" * (4 + 4 * len(names)) + "|"]
+                                          for t in names) + " | all tasks: cost | solve [ms] | wall [s] |"
+            + (" u̇ outside its data |" if outside else ""))
+    out = [head, "|---" * (4 + 4 * len(names) + outside) + "|"]
     for row, r in block["rows"].items():
         cells = []
         for t in names:
@@ -304,7 +317,9 @@ def mpc_table(block: dict) -> list[str]:
             cells += [_ci(s["cost"]), _ci(s["position_rms_m"]), _ci(s["attitude_rms_deg"], 1),
                       f"{s['left_envelope']} / {s['flights']}"]
         ms = text.num(r.get("solve_ms"), 1)
-        out.append(f"| {row} | " + " | ".join(cells) + f" | {_ci(r['all'])} | {ms} | {r['wall_s']:.0f} |")
+        share = (r.get("outside_data") or {}).get("rate_outside_share")
+        extra = f" {text.num(None if share is None else float(np.mean(share)), 0, ' %', 100)} |" if outside else ""
+        out.append(f"| {row} | " + " | ".join(cells) + f" | {_ci(r['all'])} | {ms} | {r['wall_s']:.0f} |" + extra)
     return out
 
 
