@@ -685,13 +685,18 @@ class MpcConfig:
     tasks: tuple[MpcTask, ...] = (MPC_FLIPS, MPC_FUNNEL)  # make reproduce's cut (make mpc: all five; the stage's
     # cost is mostly compilation, so two tasks of 4 seeds keep it near the ~2 min the old 3 s table took)
     seeds: int = 4  # flights per task (each its own draw of the maneuver, gusts, vibration and sensor errors)
-    models: tuple[str, ...] = ("linear-accel", "quadratic-lag", "relu-net", "relu-deep")  # report rows, in order
+    models: tuple[str, ...] = ("linear-accel", "quadratic-lag", "relu-net", "relu-net-ms", "relu-deep",
+                               "relu-deep-multistep", "mlp")  # report rows, in order
     ideal: bool = True  # also fly the ideal controller: the simulator as its own model (oracle hidden states)
     baselines: tuple[str, ...] = ("zero-stick", "trim-stick")  # open-loop rows: u = 0, u = hover-trim sticks
     cost: MpcCost = MpcCost()
     solver: MpcSolver = MpcSolver()
     envelope: MpcEnvelope = MpcEnvelope()
-    guard: MpcGuard = MpcGuard()  # what keeps each model's controller inside its data (helijax.mpc.guards)
+    # what keeps each model's controller inside its data: each stick's |u̇| at most its 0.99 quantile on train,
+    # chosen on seed-1 flights (issue 34; the report flies seed 0) among no guard, the data's stick range, the
+    # clamp, all three, and the rate at the quantiles 1, 0.999, 0.99: the lowest cost for 6 of the 7 models, and
+    # no flight lost by any
+    guard: MpcGuard = MpcGuard(stick_rate=True, rate_quantile=0.99)
     warmup_s: float = 3.0  # s, the reference pilot's flight before t = 0 (a data part's warm-up)
     observe: str = "estimate"  # what every controller sees: "estimate" (the onboard EKF's, as the data's pilot)
     # or "truth" (the exact state: an ablation, not a deployable controller)
