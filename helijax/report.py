@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 
+import scipy.stats
+
 from helijax import evaluation, models, mpc, text
 from helijax.dynamics import F_NAMES
 
@@ -90,7 +92,21 @@ def which_to_fly(metrics: dict, block: dict | None) -> list[str]:
         total = sum(t["flights"] for t in r["tasks"].values())
         out.append(f"| {title(m)} | {_f(e['rms']['overall'], 3)} | {_f(evaluation.group_rms(e['rms']), 3)} | {free} "
                    f"| {_f(r['all'][0])} | {lost} / {total} |")
+    rho = cost_free_run_spearman(metrics, block)
+    if rho is not None:
+        out += ["", f"Spearman rank correlation of MPC cost and {GOAL_HORIZON} s free-run attitude error over these "
+                f"models: {rho:.2f}."]
     return out
+
+
+def cost_free_run_spearman(metrics: dict, block: dict) -> float | None:
+    """Does MPC cost rank the flown models as their free-run attitude error does? (None: fewer than 3 to rank)."""
+    rows = block["rows"]
+    pairs = [(rows[m]["all"][0], b["attitude"]) for m in rows if rows[m].get("kind") == "model" and m in metrics
+             and (b := (metrics[m].get("rollout") or {}).get("horizons", {}).get(GOAL_HORIZON)) is not None]
+    if len(pairs) < 3:
+        return None
+    return float(scipy.stats.spearmanr(*zip(*pairs, strict=True)).statistic)
 
 
 def _horizons(metrics: dict) -> list[str]:

@@ -313,11 +313,19 @@ def test_mpc_flies_an_mlp_and_an_uncompressed_relu_net_with_the_seeds_asked(fitt
                  "--no-ideal", "--out", str(out), "--quiet"]) == 0
     body = json.loads((out / "mpc.json").read_text())
     rows = body["results"]["rows"]
-    assert {"mlp", "relu-net"} <= set(rows) and mpc.IDEAL not in rows and body["config"]["seeds"] == 3 != TINY.seeds
-    for name in ("mlp", "relu-net"):
+    # rows are named by run directory, and say which model flew
+    assert {"mlp", "relu"} <= set(rows) and mpc.IDEAL not in rows and body["config"]["seeds"] == 3 != TINY.seeds
+    assert rows["relu"]["model"] == "relu-net" and rows["mlp"]["model"] == "mlp"
+    for name in ("mlp", "relu"):
         hover = rows[name]["tasks"]["hover"]
         assert hover["flights"] == 3 and len(hover["cost_per_flight"]) == 3 and np.isfinite(hover["cost"][0]), name
     assert body["config"]["relu_compressed"] is False
+
+
+def test_rows_are_named_by_run_and_two_runs_of_one_name_by_their_parents():
+    from helijax.commands.mpc import row_names
+    assert row_names(["a/relu-deep", "b/mlp"]) == ["relu-deep", "mlp"]
+    assert row_names(["x/a/relu-deep", "x/b/relu-deep/", "mlp"]) == ["a/relu-deep", "b/relu-deep", "mlp"]
 
 
 def test_unknown_task_is_one_line_error(fitted, capsys):

@@ -201,3 +201,13 @@ def test_the_headline_says_which_model_to_fly_in_the_order_of_mpc_cost():
     assert len(rows) == 2 and rows[0].startswith(f"| {report.title('mlp')} | 0.900 |")
     assert rows[1] == f"| {report.title('linear-accel')} | 1.500 | 1.732 | 1.00 / 2.00 / 9.5 | 6.40 | 2 / 8 |"
     assert "–" in rows[0] and report.which_to_fly(metrics, None) == []
+
+
+def test_spearman_of_mpc_cost_and_free_run_attitude_needs_three_models():
+    def entry(att):
+        return {"rms": {}, "rollout": {"horizons": {"2": {"attitude": att}}}}
+
+    block = {"rows": {m: {"kind": "model", "all": [c]} for m, c in (("a", 1.0), ("b", 2.0), ("c", 3.0))}}
+    assert report.cost_free_run_spearman({"a": entry(5.0), "b": entry(6.0), "c": entry(9.0)}, block) == 1.0
+    assert report.cost_free_run_spearman({"a": entry(9.0), "b": entry(6.0), "c": entry(5.0)}, block) == -1.0
+    assert report.cost_free_run_spearman({"a": entry(5.0), "b": entry(6.0)}, block) is None
