@@ -232,3 +232,31 @@ def test_the_first_ekf_of_older_arducopter(toy_parts, pwm_u, tmp_path):
     m = report.flights[0].mapping
     assert round_trip_errors(parts, toy_parts, IDLE_S, u_true=pwm_u)["v"] < 1e-5
     assert m["r"].startswith("EKF1.PN, PE, PD [m]") and m["q"].startswith("ATT.")
+
+
+def test_a_message_written_twice_is_one_sample(good):
+    """ArduCopter 3.3 sometimes writes an EKF1/ATT message twice, byte for byte: the copy is left out, named."""
+    def twice(name, cols):
+        if name in ("XKF1", "XKQ"):
+            cols = {k: np.insert(np.asarray(v), [300, 301, 500], np.asarray(v)[[300, 301, 500]])
+                    for k, v in cols.items()}
+        return cols
+
+    parts, report = _import(good(edit=twice))
+    w = report.flights[0].warnings
+    assert any("left out as byte-for-byte copies of the message before (written twice): " in x
+               and "3 XKQ" in x and "3 XKF1" in x for x in w), w
+    assert parts.num_parts == 3 and report.flights[0].gaps == 0 and not report.skipped
+
+
+def test_a_position_that_never_moves_is_no_local_position(good):
+    """EKF2 without GPS (constant-position mode) logs PN = PE = 0 throughout: no valid local position."""
+    def no_gps(name, cols):
+        if name == "XKF1":
+            cols["PN"] = np.zeros(len(cols["PN"]))
+            cols["PE"] = np.zeros(len(cols["PE"]))
+        return cols
+
+    _expect(good(edit=no_gps), r".*toy_000.bin: XKF1\[C=0\] PN, PE are 0, 0 m in all \d+ messages: the EKF never had "
+                               r"a horizontal position \(no GPS or other position source; the log has no GPS "
+                               r"message\), so the log has no valid local position")

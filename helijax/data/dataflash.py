@@ -92,6 +92,8 @@ class DataFlashLog:
     formats: dict
     offsets: dict  # name -> [n] int64, the byte where each message starts (its 0xA3 0x95 header)
     skipped: tuple  # [file, where, problem] of what was left out (with skip)
+    repeats: tuple = ()  # (name, count) of messages left out as byte-for-byte copies of the one before
+
 
     def has(self, name: str) -> bool:
         return name in self.offsets and self.offsets[name].size > 0
@@ -153,7 +155,34 @@ def open_log(path, skip: bool = False) -> DataFlashLog:
         idx.close()
     data = np.fromfile(path, np.uint8)
     offsets, bad = _integrity(path, data.size, formats, offsets, skip)
-    return DataFlashLog(path, data, formats, offsets, tuple(bad))
+    offsets, repeats = _without_repeats(data, formats, offsets)
+    return DataFlashLog(path, data, formats, offsets, tuple(bad), repeats)
+
+
+def _without_repeats(data: np.ndarray, formats: dict, offsets: dict) -> tuple[dict, tuple]:
+    """Leave out a timed message that repeats the one before of its type byte for byte (its time included).
+
+    ArduCopter 3.3 sometimes writes the same EKF1, ATT, AHR2 message twice in a row: a copy, not a second
+    sample (a different message with the same time stays, and is a duplicate timestamp).
+    """
+    out, repeats = {}, []
+    for name, o in offsets.items():
+        fmt = formats.get(name)
+        if o.size < 2 or fmt is None or not ({"TimeUS", "TimeMS"} & set(fmt.columns)):
+            out[name] = o
+            continue
+        dt, _ = _dtype(fmt)
+        tcol = "TimeUS" if "TimeUS" in fmt.columns else "TimeMS"
+        at, size = dt.fields[tcol][1] + 3, dt.fields[tcol][0].itemsize
+        t = data[o[:, None] + at + np.arange(size)]
+        same = np.flatnonzero(np.all(t[1:] == t[:-1], axis=1)) + 1  # only messages of one time can be copies
+        span = np.arange(fmt.len)
+        copy = np.zeros(o.size, bool)
+        copy[same[np.all(data[o[same][:, None] + span] == data[o[same - 1][:, None] + span], axis=1)]] = True
+        out[name] = o[~copy]
+        if copy.any():
+            repeats.append((name, int(copy.sum())))
+    return out, tuple(repeats)
 
 
 def _dtype(fmt) -> tuple[np.dtype, list]:
@@ -320,6 +349,16 @@ def _ekf(log: DataFlashLog) -> str:
                          "their message before ArduPilot 3.6; is EKF logging on in LOG_BITMASK?)")
 
 
+def _check_position(log: DataFlashLog, label: str, got: dict) -> None:
+    """A horizontal position that never moves is no local position: the EKF had no GPS (constant-position mode)."""
+    pn, pe = got["PN"], got["PE"]
+    if pn.size and np.ptp(pn) == 0 and np.ptp(pe) == 0:
+        gps = "" if log.has("GPS") else "; the log has no GPS message"
+        raise LogFormatError(f"{log.path}: {label} PN, PE are {pn[0]:g}, {pe[0]:g} m in all {pn.size} messages: the "
+                             f"EKF never had a horizontal position (no GPS or other position source{gps}), so the "
+                             "log has no valid local position")
+
+
 def _attitude(log: DataFlashLog, opts: DataFlashOptions, ekf: str) -> tuple[Stream, str]:
     source = opts.attitude
     if source == "auto":
@@ -370,11 +409,15 @@ def read_dataflash_flight(path, options: DataFlashOptions = DEFAULT_OPTIONS,
     params, warnings = parameters(log)
     ekf = _ekf(log)
     t, got, where, label = messages(log, ekf, ["PN", "PE", "PD", "VN", "VE", "VD"], ("C", options.ekf_core))
+    _check_position(log, label, got)
     r = Stream(label, t, np.stack([got["PN"], got["PE"], got["PD"]], axis=1), where)
     v = Stream(label, t, np.stack([got["VN"], got["VE"], got["VD"]], axis=1), where)
     q, q_note = _attitude(log, options, ekf)
     w, w_note = _rates(log, options)
     u, names, mapping = rc_controls(log, params)
+    if log.repeats:
+        warnings.append("left out as byte-for-byte copies of the message before (written twice): "
+                        + ", ".join(f"{n} {name}" for name, n in log.repeats))
     if not params:
         warnings.append("the log has no PARM messages: RCMAP and RC calibration are ArduPilot's defaults")
     mapping = {"r": f"{label}.PN, PE, PD [m], NED from the EKF origin", "q": q_note,
