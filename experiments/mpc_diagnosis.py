@@ -10,7 +10,7 @@ baselines and no ideal row, then writes to OUT (default reports/mpc-diagnosis-se
 * ``mpc_diagnosis.png`` (:func:`helijax.plots.mpc_diagnosis`): that flight for
   every row — the model's fv_z against f̃, and |u̇| per stick against the data's
   largest. The flight shown is ``--flight``, else the first one the first row
-  that lost any lost.
+  that lost any lost after the longest time inside.
 """
 
 from __future__ import annotations
@@ -45,12 +45,13 @@ def fly(run_dirs, config: configs.MpcConfig, seed: int, progress: bool):
 
 
 def shown_flight(flights: dict, choice: int | None) -> int:
+    """``choice``, else the lost flight that stayed inside longest, of the first row that lost any."""
     if choice is not None:
         return choice
     for fl in flights.values():
         lost = np.flatnonzero(~np.all(fl.alive, axis=1))
         if lost.size:
-            return int(lost[0])
+            return int(lost[np.argmax(diagnosis.inside_steps(fl.alive[lost]))])
     return 0
 
 

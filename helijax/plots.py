@@ -842,11 +842,12 @@ def mpc_diagnosis(panels: Mapping[str, Mapping], path, component: str = "fv_z",
     stick_colours = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9")
     for col, (row, p) in enumerate(panels.items()):
         top, bottom = axes[0, col], axes[1, col]
-        t = _finite(f"{row} t", p["t"])
-        f_hat = _finite(f"{row} f_hat", p["f_hat"], ndim=2)
-        f_true = _finite(f"{row} f_true", p["f_true"], ndim=2)
-        top.plot(t, f_true[:, c], color=OBSERVED_COLOUR, linewidth=0.8, label="f̃ of the true flight")
-        top.plot(t, f_hat[:, c], color=_mpc_colour(row), linewidth=1.0, label="the model's f")
+        if len(p["t"]):  # a flight lost before its first full window has no f to show
+            t = _finite(f"{row} t", p["t"])
+            f_hat = _finite(f"{row} f_hat", p["f_hat"], ndim=2)
+            f_true = _finite(f"{row} f_true", p["f_true"], ndim=2)
+            top.plot(t, f_true[:, c], color=OBSERVED_COLOUR, linewidth=0.8, label="f̃ of the true flight")
+            top.plot(t, f_hat[:, c], color=_mpc_colour(row), linewidth=1.0, label="the model's f")
         top.set_ylabel(f"{_component_label(component)}")
         top.set_title(display_name(row) + ("" if p["lost_s"] is None else f" (lost at {p['lost_s']:.1f} s)"))
         rates = _finite(f"{row} rates", p["rates"], ndim=2)
