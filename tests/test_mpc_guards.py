@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -156,3 +157,17 @@ def test_the_diagnosis_experiment_writes_its_figure_and_figures(tmp_path):
     assert len(row["f_rms"]) == 6 and 0.0 <= np.mean(row["outside_data"]["rate_outside_share"]) <= 1.0
     assert (out / "mpc_diagnosis.png").stat().st_size > 10_000
     assert mpc_diagnosis.main([str(tmp_path / "ql"), "--config", "tiny", "--out", str(out), "--quiet"]) == 2
+
+
+def test_a_guard_for_a_run_whose_data_is_gone_says_how_to_fly_without_it(tmp_path, capsys):
+    data = tmp_path / "data"
+    save_dataset(simulate(PRESETS["tiny"], seed=0, progress=False), data)
+    assert main(["fit", "linear-accel", "--data", str(data), "--out", str(tmp_path / "la"), "--quiet"]) == 0
+    shutil.rmtree(data)
+    capsys.readouterr()
+    assert main(["mpc", str(tmp_path / "la"), "--config", "tiny", "--guard", "rate", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the MPC guard needs the data the run was fitted on" in err[0]
+    assert err[0].endswith("pass --guard none to fly without it")
+    assert main(["mpc", str(tmp_path / "la"), "--config", "tiny", "--guard", "none", "rate", "--quiet"]) == 2
+    assert "--guard none cannot be combined with rate" in capsys.readouterr().err

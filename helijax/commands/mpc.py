@@ -122,8 +122,9 @@ def run(args):
         if prepared is not None:
             ranges[row] = guards.data_range(prepared.splits["train"], config.guard)
         elif config.guard.any:
-            raise HelijaxError(f"{run_dir}: --guard needs the data the run was fitted on, which is not here "
-                               f"({(runs.read_meta(run_dir).get('data') or {}).get('path')})")
+            raise HelijaxError(f"{run_dir}: the MPC guard needs the data the run was fitted on, which is not here "
+                               f"({(runs.read_meta(run_dir).get('data') or {}).get('path')}); pass --guard none to "
+                               "fly without it")
     block, flights = mpc.evaluate_models(models, config, seed=args.seed, task_names=args.task,
                                          progress=not args.quiet, ranges=ranges)
     table = "\n".join(mpc.mpc_table(block) + [""] + mpc.ranking_lines(block)) + "\n"
