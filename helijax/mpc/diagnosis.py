@@ -68,5 +68,5 @@ def f_along(model: Model, states_Nx13: np.ndarray, sticks_NxC: np.ndarray, dt: f
     if n < W:
         return np.zeros(0), np.zeros((0, 6)), np.zeros((0, 6))
     idx = np.arange(W - 1, n)
-    wins = jnp.stack([rows[i - W + 1 : i + 1] for i in idx])
+    wins = features.window(rows[None], np.stack([np.zeros_like(idx), idx], axis=1), W - 1)
     return idx * dt, np.asarray(model.predict(wins)), f_true[idx]

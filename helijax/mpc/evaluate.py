@@ -181,11 +181,10 @@ def task_scores(flights: closed_loop.Flights, sel: np.ndarray, u_trim_C: np.ndar
     alive = flights.alive[sel]
     kept = np.all(alive, axis=1)
     u = flights.sticks[sel][kept]
-    u_prev = np.concatenate([np.broadcast_to(u_trim_C, (u.shape[0], 1, u.shape[-1])), u[:, :-1]], axis=1)
-    steps_inside = np.cumprod(alive, axis=1).sum(axis=1) - 1
+    steps_inside = diagnosis.inside_steps(alive)
     out = {"flights": int(sel.sum()), "left_envelope": int((~kept).sum()),
            "effort_rms": _rms(np.linalg.norm(u - u_trim_C, axis=-1)),
-           "stick_rate_rms_per_s": _rms(np.linalg.norm(u - u_prev, axis=-1) / flights.dt),
+           "stick_rate_rms_per_s": _rms(np.linalg.norm(diagnosis.stick_rates(u, u_trim_C, flights.dt), axis=-1)),
            "time_inside_s": float(np.mean(steps_inside) * flights.dt)}
     for k in ("cost", "position_rms_m", "attitude_rms_deg"):
         out[k] = interval(per[k][sel], confidence)
