@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     try:
         config = dataclasses.replace(configs.get(a.config).mpc, baselines=())
         if a.guard is not None:
-            config = dataclasses.replace(config, guard=mpc_command.guard_of(a.guard))
+            config = dataclasses.replace(config, guard=mpc_command.guard_of(a.guard, config.guard.rate_quantile))
         outputs.check_target(out, "mpc-diagnosis", overwrite=a.overwrite)
         models, ranges, block, flights = fly(a.runs, config.validate(), a.seed, not a.quiet)
         e = shown_flight(flights, a.flight)

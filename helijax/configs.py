@@ -587,11 +587,20 @@ class MpcSolver:
     horizon_s: float = 0.7  # s, prediction horizon (35 steps at the model's 50 Hz)
     replan_hz: float = 10.0  # Hz, solves per second (50: every control step; 10: every fifth, the plan's
     # next controls flown in between, as a real-time controller with a slow model would)
-    iterations: int = 10  # Adam steps per solve (10 at 10 Hz costs what 2 at 50 Hz do)
+    iterations: int = 10  # Adam steps per solve (10 at 10 Hz costs what 2 at 50 Hz do: at_rate)
     first_iterations: int = 30  # Adam steps of a flight's first solve (cold start at trim sticks)
     learning_rate: float = 0.03  # stick units, Adam's step size
     beta1: float = 0.5  # Adam's first-moment decay (short memory: the optimum moves every control step)
     beta2: float = 0.99  # Adam's second-moment decay
+
+    def at_rate(self, replan_hz: float, iterations: int | None = None) -> "MpcSolver":
+        """This solver replanning at ``replan_hz``, with ``iterations`` Adam steps per solve, or, when None, as many
+        as keep its Adam steps per second (10 at 10 Hz is 2 at 50 Hz: the same gradient budget, so a faster
+        replan costs no more per second of flight; at least 1). The first solve of a flight keeps its count."""
+        _positive_finite("MPC replanning rate", replan_hz)
+        if iterations is None:
+            iterations = max(1, int(round(self.iterations * self.replan_hz / replan_hz)))
+        return dataclasses.replace(self, replan_hz=float(replan_hz), iterations=int(iterations))
 
 
 MPC_STICK_GUARDS = ("box", "data")

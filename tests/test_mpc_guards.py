@@ -171,3 +171,36 @@ def test_a_guard_for_a_run_whose_data_is_gone_says_how_to_fly_without_it(tmp_pat
     assert err[0].endswith("pass --guard none to fly without it")
     assert main(["mpc", str(tmp_path / "la"), "--config", "tiny", "--guard", "none", "rate", "--quiet"]) == 2
     assert "--guard none cannot be combined with rate" in capsys.readouterr().err
+
+
+def test_a_faster_replan_keeps_the_adam_steps_per_second():
+    solver = configs.MpcSolver()  # 10 steps per solve at 10 Hz
+    fast = solver.at_rate(50.0)
+    assert (fast.replan_hz, fast.iterations, fast.first_iterations) == (50.0, 2, solver.first_iterations)
+    assert solver.at_rate(25.0).iterations == 4
+    assert solver.at_rate(1000.0).iterations == 1  # never below one step
+    assert solver.at_rate(50.0, iterations=3).iterations == 3
+    assert solver.at_rate(10.0) == solver
+    with pytest.raises(HelijaxError, match="replanning rate"):
+        solver.at_rate(0.0)
+
+
+def _mpc_args(*extra):
+    from helijax.cli import build_parser
+
+    return build_parser().parse_args(["mpc", "run", *extra])
+
+
+def test_the_mpc_command_scales_iterations_and_keeps_the_configs_rate_quantile():
+    from helijax.commands import mpc as mpc_command
+
+    default = configs.get("paper").mpc_full
+    fast = mpc_command.mpc_config(_mpc_args("--replan-hz", "50"))
+    assert (fast.solver.replan_hz, fast.solver.iterations) == (50.0, 2)
+    assert mpc_command.mpc_config(_mpc_args("--replan-hz", "50", "--iterations", "1")).solver.iterations == 1
+    rate = mpc_command.mpc_config(_mpc_args("--guard", "rate")).guard
+    assert rate.stick_rate and rate.rate_quantile == default.guard.rate_quantile == 0.99
+    largest = mpc_command.mpc_config(_mpc_args("--guard", "rate", "--rate-quantile", "1")).guard
+    assert largest.rate_quantile == 1.0
+    with pytest.raises(HelijaxError, match=r"quantile must lie in \(0, 1\] \(got 1.5\)"):
+        mpc_command.mpc_config(_mpc_args("--rate-quantile", "1.5"))

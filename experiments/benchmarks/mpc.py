@@ -6,7 +6,10 @@ controls in between. Timed (medians, compile excluded): one solve and its parts,
 one forward rollout of the horizon and one gradient of the plan cost. The ms per
 control step is a solve's time spread over the control intervals it serves
 (``solve × replan_hz / rate``); real time at the models' 50 Hz is < 20 ms per
-control step, i.e. a solve that ends before the next replan. A solve is about
+control step, i.e. a solve that ends before the next replan. ``solve_50hz`` is the
+same solve replanning at 50 Hz, every control step, with the Adam steps per
+second kept (:meth:`~helijax.configs.MpcSolver.at_rate`: 2 per solve): real
+time there is a solve under 20 ms. A solve is about
 ``iterations`` gradients, so the gradient (a forward and a reverse pass
 through every predicted sample) is what dominates; for relu-net that is
 streaming its six heads' first-layer W (6 × 390 × 2500) twice per sample.
@@ -90,20 +93,23 @@ def _hover(dt: float, horizon: int):
 
 
 ROUNDS = 3  # interleaved rounds over all rows (see the module docstring)
-PARTS = ("solve", "forward_rollout", "gradient")
+PARTS = ("solve", "solve_50hz", "forward_rollout", "gradient")
+FAST_REPLAN_HZ = 50.0  # a solve every control step, its Adam steps scaled to the same number per second
 
 
 def _timers(policy, pl, s, ref, u_trim, horizon: int) -> dict:
     """``{part: (jitted fn, args)}`` for one policy: a control step, a forward rollout, a plan-cost gradient."""
     pstate = policy.init(pl, s, u_trim, horizon)
     act = jax.jit(lambda p, st, ss, r: p.act(st, ss, r, False)[0])
+    fast = policy.replace(solver=policy.solver.at_rate(FAST_REPLAN_HZ))
     dyn, ctx = policy.dyn, pstate[0]
     plan = pstate[1]
     fwd = jax.jit(lambda d, c, ss, u: d.rollout(c, ss, u))
     problem = controller.Problem(ctx=ctx, s=s, u_last=u_trim, ref=ref)
     grad = jax.jit(lambda d, pb, u: jax.grad(lambda uu: controller.plan_cost(
         d, pb.ctx, pb.s, uu, pb.u_last, u_trim, pb.ref, policy.dt, policy.cost))(u))
-    return {"solve": (act, (policy, pstate, s, ref)), "forward_rollout": (fwd, (dyn, ctx, s, plan)),
+    return {"solve": (act, (policy, pstate, s, ref)), "solve_50hz": (act, (fast, pstate, s, ref)),
+            "forward_rollout": (fwd, (dyn, ctx, s, plan)),
             "gradient": (grad, (dyn, problem, plan))}
 
 
@@ -117,7 +123,8 @@ def run(quick: bool, relu_run: str | None = None) -> dict:
     rows = mpc.models_from_fitted(fitted, prepared.rate_hz, prepared.num_lags, prepared.control_names)
     rows.update(relu_rows)
     result = {"horizon_steps": horizon, "iterations_per_solve": config.solver.iterations,
-              "replan_hz": config.solver.replan_hz,
+              "replan_hz": config.solver.replan_hz, "replan_hz_fast": FAST_REPLAN_HZ,
+              "iterations_per_solve_fast": config.solver.at_rate(FAST_REPLAN_HZ).iterations,
               "real_time_budget_ms": 1e3 * dt, "relu_net": relu_compress.relu_pair(quick, relu_run)[4],
               "rounds": ROUNDS, "load_average_1min": os.getloadavg()[0]}
     policies = {name: closed_loop.Mpc(dyn=controller.LearnedDynamics(m), u_trim=u_trim, dt=dt, cost=config.cost,
@@ -144,5 +151,7 @@ def run(quick: bool, relu_run: str | None = None) -> dict:
     ref_ms = result["relu-net (fp32)"]["control_step_ms"]
     result["speedup_vs_relu_net_fp32"] = {name: round(ref_ms / result[name]["control_step_ms"], 2) for name in times}
     result["real_time"] = {name: result[name]["control_step_ms"] < result["real_time_budget_ms"] for name in times}
+    # at 50 Hz a solve serves one control step: real time is a solve inside one control interval
+    result["real_time_50hz"] = {name: result[name]["solve_50hz_ms"] < result["real_time_budget_ms"] for name in times}
     result["load_average_1min_after"] = os.getloadavg()[0]
     return result

@@ -34,14 +34,20 @@ def register(sub):
                    help="full: all five tasks, 10 seeds (make mpc); report: make reproduce's (flips, funnel; 4 seeds)")
     p.add_argument("--seeds", type=positive_int, default=None, help="flights per task (default: the cut's)")
     p.add_argument("--replan-hz", type=float, default=None,
-                   help="solves per second, 50 (every control step) or 10 (default: the config's)")
+                   help="solves per second, 50 (every control step) or 10 (default: the config's); the Adam "
+                        "steps per solve scale with it so their number per second stays (10 at 10 Hz, 2 at 50 Hz)")
+    p.add_argument("--iterations", type=positive_int, default=None,
+                   help="Adam steps per solve (default: the config's, scaled to --replan-hz)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of every flight's draws")
     p.add_argument("--no-ideal", action="store_true", help="leave out the ideal controller (the simulator as model)")
     p.add_argument("--guard", nargs="+", default=None, choices=GUARDS, metavar="GUARD",
                    help="keep each controller inside its model's training data: sticks (each stick within its "
-                        "range there), rate (each stick's |du/dt| at most its largest there), clamp (the model "
-                        "reads every window feature clipped to its range there); none: no guard (default: the "
-                        "config's)")
+                        "range there), rate (each stick's |du/dt| at most its --rate-quantile there), clamp (the "
+                        "model reads every window feature clipped to its range there); none: no guard (default: "
+                        "the config's)")
+    p.add_argument("--rate-quantile", type=float, default=None, metavar="Q",
+                   help="the quantile of each stick's |du/dt| in the training data that bounds it under the rate "
+                        "guard, in (0, 1] (1: the largest; default: the config's)")
     p.add_argument("--relu-uncompressed", action="store_true",
                    help="fly relu-net with its full heads (default: compressed for real time, from its run's data)")
     p.add_argument("--out", default=None, help="directory to write mpc.json, mpc.md and mpc.png")
@@ -56,14 +62,17 @@ def mpc_config(args) -> configs.MpcConfig:
     config = study.mpc_full if args.cut == "full" else study.mpc
     if args.seeds is not None:
         config = dataclasses.replace(config, seeds=args.seeds)
-    if args.replan_hz is not None:
-        config = dataclasses.replace(config, solver=dataclasses.replace(config.solver, replan_hz=args.replan_hz))
+    if args.replan_hz is not None or args.iterations is not None:
+        hz = config.solver.replan_hz if args.replan_hz is None else args.replan_hz
+        config = dataclasses.replace(config, solver=config.solver.at_rate(hz, args.iterations))
     if args.no_ideal:
         config = dataclasses.replace(config, ideal=False)
     if args.relu_uncompressed:
         config = dataclasses.replace(config, relu_compressed=False)
     if args.guard is not None:
-        config = dataclasses.replace(config, guard=guard_of(args.guard))
+        config = dataclasses.replace(config, guard=guard_of(args.guard, config.guard.rate_quantile))
+    if args.rate_quantile is not None:
+        config = dataclasses.replace(config, guard=dataclasses.replace(config.guard, rate_quantile=args.rate_quantile))
     for name in args.task or ():
         config.task(name)
     return config.validate()
@@ -72,12 +81,13 @@ def mpc_config(args) -> configs.MpcConfig:
 GUARDS = ("sticks", "rate", "clamp", "none")
 
 
-def guard_of(names) -> configs.MpcGuard:
-    """``--guard`` words as an :class:`~helijax.configs.MpcGuard` (``none`` alone: no guard)."""
+def guard_of(names, rate_quantile: float = 1.0) -> configs.MpcGuard:
+    """``--guard`` words as an :class:`~helijax.configs.MpcGuard` (``none`` alone: no guard); ``rate`` bounds each
+    stick's |u̇| by its ``rate_quantile`` in the training data."""
     if "none" in names and len(names) > 1:
         raise HelijaxError(f"--guard none cannot be combined with {', '.join(n for n in names if n != 'none')}")
     return configs.MpcGuard(sticks="data" if "sticks" in names else "box", stick_rate="rate" in names,
-                            clamp_inputs="clamp" in names)
+                            clamp_inputs="clamp" in names, rate_quantile=rate_quantile)
 
 
 def run_data(run_dir, cache: dict | None = None):
