@@ -23,7 +23,7 @@ from helijax.configs import DeepConfig, MultistepConfig, RolloutConfig, StudyCon
 from helijax.data import pipeline
 from helijax.models import deep, linear, relu
 from helijax.sim import cache
-from helijax.training import multistep, relu_deep, relu_net
+from helijax.training import multistep, relu_data, relu_deep
 from helijax.training.loop import TrainingDiverged
 
 
@@ -42,8 +42,8 @@ def init_activity(prepared, recipe, key, raw_inputs: bool = True) -> np.ndarray:
     mean_D, inv_std_D = np.zeros(width, np.float32), np.ones(width, np.float32)
     if recipe.standardise:
         mean_D, inv_std_D = pipeline.window_moments(train)
-    data = relu_net.make_train_data(train, base, mean_D, inv_std_D)
-    heads = relu.fold_standardisation(relu_net.init_heads(data, recipe, key), data.mean_D, data.inv_std_D)
+    data = relu_data.make_train_data(train, base, mean_D, inv_std_D)
+    heads = relu.fold_standardisation(relu_data.init_heads(data, recipe, key), data.mean_D, data.inv_std_D)
     return np.asarray(relu.unit_activity_on_split({"heads": heads}, train)).reshape(-1)
 
 
@@ -106,9 +106,9 @@ def _arm_summary(spec, params, prepared, act, seconds, **extra) -> dict:
 
 def init_curvature(data, recipe, key, pool: int = 4096) -> float:
     """λ_max of the output-layer Hessian at init, the largest over the six heads, on training windows as the
-    net sees them (``data`` from :func:`helijax.training.relu_net.prepare_data`)."""
-    heads = relu_net.init_heads(data, recipe, key)
-    p = relu_net.exemplar_pool(data, jax.random.fold_in(key, 99), pool)
+    net sees them (``data`` from :func:`helijax.training.relu_data.prepare_data`)."""
+    heads = relu_data.init_heads(data, recipe, key)
+    p = relu_data.exemplar_pool(data, jax.random.fold_in(key, 99), pool)
     return float(np.max(np.asarray(relu.output_curvature(heads, p))))
 
 
@@ -136,7 +136,7 @@ def ablate_init(prepared, config: StudyConfig, key, progress=False) -> dict:
     out = {"hidden_units": N, "steps": shared.steps, "recipe": "paper", "shared_learning_rate": shared.learning_rate,
            "offset_ratio": window_offset_ratio(prepared.splits["train"]),
            "start_fraction": config.init_ablation_stable_fraction, "backoff": config.init_ablation_backoff, "arms": []}
-    _, data, _ = relu_net.prepare_data(prepared, shared)
+    _, data, _ = relu_data.prepare_data(prepared, shared)
     for i, init in enumerate(("exemplar", "gaussian")):
         recipe = dataclasses.replace(shared, init=init).validate()
         k_init = jax.random.fold_in(key, 20 + i)

@@ -15,7 +15,7 @@ from helijax import configs
 from helijax.cli import main
 from helijax.data import pipeline
 from helijax.data.dataset import save_dataset
-from helijax.training import loop, relu_net
+from helijax.training import loop, relu_fit, relu_step
 from helijax.training.checkpoints import Checkpoints
 
 UNITS = "40"  # the default recipe at a CI size: its plan chooses among N = 40, 16, 8
@@ -67,14 +67,14 @@ def test_a_wall_clock_plan_replays_exactly_on_a_fresh_fit(data_dir, tmp_path, mo
 def test_fit_resume_on_the_command_line_ends_as_the_uninterrupted_fit(data_dir, tmp_path, monkeypatch):
     args = ("--recipe", "tiny", "--steps", "200", "--checkpoint-every", "50")
     whole = fit(data_dir, tmp_path / "whole", *args)
-    real, calls = relu_net.advance, itertools.count()
+    real, calls = relu_step.advance, itertools.count()
 
     def dies_in_the_fourth_chunk(*a, **kw):
         if next(calls) == 3:
             raise KeyboardInterrupt
         return real(*a, **kw)
 
-    monkeypatch.setattr(relu_net, "advance", dies_in_the_fourth_chunk)
+    monkeypatch.setattr(relu_step, "advance", dies_in_the_fourth_chunk)
     argv = ["fit", "relu-net", "--data", str(data_dir), "--out", str(tmp_path / "r"), "--hidden-units", UNITS,
             "--quiet", *args]
     assert main(argv) == 130 and not (tmp_path / "r" / "model.json").exists()
@@ -117,7 +117,7 @@ RESUMABLE = configs.fast_recipe(hidden_units=40, batch_size=64, chunk=20, eval_e
 def _fit(prepared, directory, on_chunk=None, recipe=RESUMABLE):
     ckpt = Checkpoints(directory, {"config": dataclasses.asdict(recipe)}, max_to_keep=2, resume=True)
     try:
-        return relu_net.fit(prepared, recipe, jax.random.PRNGKey(3), checkpoints=ckpt, progress=False,
+        return relu_fit.fit(prepared, recipe, jax.random.PRNGKey(3), checkpoints=ckpt, progress=False,
                             on_chunk=on_chunk)
     finally:
         ckpt.close()
@@ -164,7 +164,7 @@ def test_a_blow_up_backs_off_from_the_last_good_state_and_records_it(prepared):
     """Adam at a rate of 10 blows the toy's validation up; a hundredth of it, then another, learns."""
     recipe = configs.tiny_recipe(learning_rate=10.0, backoff=0.01, retries=2, steps=200, eval_every=50,
                                  checkpoint_every=50)
-    params, report = relu_net.fit(prepared, recipe, jax.random.PRNGKey(0), progress=False)
+    params, report = relu_fit.fit(prepared, recipe, jax.random.PRNGKey(0), progress=False)
     backoffs = [h for h in report.history if "backoff" in h]
     assert 1 <= len(backoffs) <= 2
     assert backoffs[0]["backoff"]["learning_rate"] == pytest.approx(0.1)
@@ -174,7 +174,7 @@ def test_a_blow_up_backs_off_from_the_last_good_state_and_records_it(prepared):
     assert np.mean(report.best_val) < np.mean(start)  # it learned after backing off
     # without retries the same run fails, and its error advises no recipe the user is running
     with pytest.raises(loop.TrainingDiverged) as err:
-        relu_net.fit(prepared, dataclasses.replace(recipe, retries=0, name="fast"), jax.random.PRNGKey(0),
+        relu_fit.fit(prepared, dataclasses.replace(recipe, retries=0, name="fast"), jax.random.PRNGKey(0),
                      progress=False)
     assert "--learning-rate" in str(err.value) and "--recipe fast" not in str(err.value)
 

@@ -17,7 +17,7 @@ import dataclasses, json
 import jax, jax.numpy as jnp, numpy as np
 from helijax import configs, features
 from helijax.models import relu
-from helijax.training import parallel, relu_net
+from helijax.training import parallel, relu_step
 
 assert len(jax.devices()) == 4, jax.devices()
 t = np.arange(3 * 30 * 15, dtype=np.float32).reshape(3, 30, 15)
@@ -25,15 +25,15 @@ xy = jnp.asarray(np.sin(0.37 * t) + 0.1 * np.cos(1.3 * t))
 index = jnp.asarray([(p, t) for p in range(3) for t in range(4, 30)], jnp.int32)
 residual = jnp.asarray(np.cos(0.5 * np.arange(index.shape[0] * 6, dtype=np.float32)).reshape(-1, 6))
 D = 5 * 15
-data = relu_net.TrainData(xy=xy, index=index, residual=residual, mean_D=jnp.zeros(D), inv_std_D=jnp.ones(D),
-                          target_std_H=jnp.ones(6), num_lags=4)
+data = relu_step.TrainData(xy=xy, index=index, residual=residual, mean_D=jnp.zeros(D), inv_std_D=jnp.ones(D),
+                           target_std_H=jnp.ones(6), num_lags=4)
 recipe = configs.tiny_recipe(hidden_units=16, batch_size=8, warmup_steps=0)
 heads = relu.init_exemplar(jax.random.PRNGKey(0), features.flat_window(xy, index, 4), 16, unit_gain=True)
-state = relu_net.init_state(heads, recipe)
-single, m1 = relu_net.advance(state, data, jax.random.PRNGKey(3), recipe, 5)
+state = relu_step.init_state(heads, recipe)
+single, m1 = relu_step.advance(state, data, jax.random.PRNGKey(3), recipe, 5)
 mesh = parallel.batch_mesh()
-sharded, m4 = relu_net.advance(parallel.replicate(mesh, state), parallel.replicate(mesh, data),
-                               jax.random.PRNGKey(3), recipe, 5, mesh)
+sharded, m4 = relu_step.advance(parallel.replicate(mesh, state), parallel.replicate(mesh, data),
+                                jax.random.PRNGKey(3), recipe, 5, mesh)
 print(json.dumps({
     "mse_single": np.asarray(m1["loss"]).tolist(), "mse_sharded": np.asarray(m4["loss"]).tolist(),
     "max_param_diff": max(float(jnp.max(jnp.abs(a - b))) for a, b in

@@ -20,7 +20,7 @@ from helijax.cli import main
 from helijax.data import pipeline
 from helijax.data.dataset import save_dataset
 from helijax.outputs import OutputError
-from helijax.training import loop, relu_net
+from helijax.training import loop, relu_data, relu_fit, relu_step
 from helijax.training.checkpoints import Checkpoints
 
 from helpers import lock_folder, tree_digest
@@ -172,16 +172,16 @@ def small(toy_parts):
     prepared = pipeline.prepare(toy_parts, 50.0, 0.1, 0)
     recipe = configs.tiny_recipe(hidden_units=8, steps=150, chunk=50, eval_every=50, checkpoint_every=50,
                                  max_to_keep=3)
-    _, data, val = relu_net.prepare_data(prepared, recipe)
+    _, data, val = relu_data.prepare_data(prepared, recipe)
     return recipe, data, val
 
 
 def _run(small, directory, resume=False, on_chunk=None):
     recipe, data, val = small
-    state = relu_net.init_state(relu_net.init_heads(data, recipe, jax.random.PRNGKey(1)), recipe)
+    state = relu_step.init_state(relu_data.init_heads(data, recipe, jax.random.PRNGKey(1)), recipe)
     ckpt = Checkpoints(directory, {"config": dataclasses.asdict(recipe)}, max_to_keep=3, resume=resume)
     try:
-        return loop.train(relu_net.Trainer(recipe, data, val), state, jax.random.PRNGKey(2), checkpoints=ckpt,
+        return loop.train(relu_fit.Trainer(recipe, data, val), state, jax.random.PRNGKey(2), checkpoints=ckpt,
                           progress=False, on_chunk=on_chunk)
     finally:
         ckpt.close()

@@ -16,7 +16,7 @@ from helijax.data import pipeline
 from helijax.data.dataset import save_dataset
 from helijax.errors import HelijaxError
 from helijax.models import relu
-from helijax.training import loop, relu_budget, relu_net, relu_ridge
+from helijax.training import loop, relu_budget, relu_data, relu_fit, relu_ridge, relu_step
 
 RECIPE = configs.tiny_recipe(hidden_units=12)
 
@@ -28,8 +28,8 @@ def prepared(toy_parts):
 
 @pytest.fixture(scope="module")
 def data(prepared):
-    _, train, val = relu_net.prepare_data(prepared, RECIPE)
-    heads = relu_net.init_heads(train, RECIPE, jax.random.PRNGKey(0))
+    _, train, val = relu_data.prepare_data(prepared, RECIPE)
+    heads = relu_data.init_heads(train, RECIPE, jax.random.PRNGKey(0))
     return heads, train, val
 
 
@@ -127,7 +127,7 @@ def test_a_wall_clock_fit_records_its_plan_and_keeps_the_recipes_dtype(prepared)
                                  budget_min_fraction=0.25, output_init="ridge", matmul_dtype="bfloat16")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        params, report = relu_net.fit(prepared, recipe, jax.random.PRNGKey(0), progress=False)
+        params, report = relu_fit.fit(prepared, recipe, jax.random.PRNGKey(0), progress=False)
     plan = report.choice["budget"]
     assert plan["budget"] == "time" and plan["deadline_s"] is not None and plan["step_ms"]
     # the dtype is the recipe's setting, never a timing (float32 only where the backend has no bf16 at all)
@@ -145,15 +145,15 @@ def test_a_wall_clock_fit_records_its_plan_and_keeps_the_recipes_dtype(prepared)
 
 def test_the_deadline_stops_a_run_and_validates_its_last_chunk(prepared):
     recipe = dataclasses.replace(RECIPE, steps=300, val_rows=0)
-    _, train, val = relu_net.prepare_data(prepared, recipe)
-    heads = relu_net.init_heads(train, recipe, jax.random.PRNGKey(0))
-    trainer = relu_net.Trainer(recipe, train, val, deadline_s=0.0)
-    result = loop.train(trainer, relu_net.init_state(heads, recipe), jax.random.PRNGKey(1), progress=False)
+    _, train, val = relu_data.prepare_data(prepared, recipe)
+    heads = relu_data.init_heads(train, recipe, jax.random.PRNGKey(0))
+    trainer = relu_fit.Trainer(recipe, train, val, deadline_s=0.0)
+    result = loop.train(trainer, relu_step.init_state(heads, recipe), jax.random.PRNGKey(1), progress=False)
     last = result.history[-1]
     assert last["step"] == recipe.chunk and last.get("stopped_at_deadline") and "val" in last
     # a replayed deadline stops at its step, whatever the clock says
-    replay = relu_net.Trainer(recipe, train, val, stop_step=2 * recipe.chunk)
-    result = loop.train(replay, relu_net.init_state(heads, recipe), jax.random.PRNGKey(1), progress=False)
+    replay = relu_fit.Trainer(recipe, train, val, stop_step=2 * recipe.chunk)
+    result = loop.train(replay, relu_step.init_state(heads, recipe), jax.random.PRNGKey(1), progress=False)
     assert result.history[-1]["step"] == 2 * recipe.chunk and result.history[-1].get("stopped_at_deadline")
 
 
@@ -174,10 +174,10 @@ def test_fast_plans_by_work_and_steps_given_turn_the_plan_off():
 def test_validation_subset_is_fixed_and_sized(data):
     _, _, val = data
     recipe = dataclasses.replace(RECIPE, val_rows=10)
-    a = relu_net.validation_subset(val, recipe, jax.random.PRNGKey(2))
-    b = relu_net.validation_subset(val, recipe, jax.random.PRNGKey(2))
+    a = relu_data.validation_subset(val, recipe, jax.random.PRNGKey(2))
+    b = relu_data.validation_subset(val, recipe, jax.random.PRNGKey(2))
     assert a.index.shape[0] == 10 and np.array_equal(np.asarray(a.index), np.asarray(b.index))
-    assert relu_net.validation_subset(val, dataclasses.replace(recipe, val_rows=0), None) is val
+    assert relu_data.validation_subset(val, dataclasses.replace(recipe, val_rows=0), None) is val
 
 
 def test_fit_budget_s_writes_the_choice_and_the_curve_to_model_json(toy_parts, tmp_path):

@@ -12,7 +12,7 @@ from helijax import configs, features, training
 from helijax.data import pipeline
 from helijax.errors import HelijaxError
 from helijax.models import relu
-from helijax.training import loop, optim, relu_net
+from helijax.training import loop, optim, relu_data, relu_fit, relu_step
 from helijax.training.checkpoints import Checkpoints
 
 RECIPE = configs.tiny_recipe()  # one recipe for the runs below, so the jitted chunk compiles once
@@ -26,9 +26,9 @@ def loss_fn(heads, x_HxBxD, r_HxB):
 
 def train_step(state, data, key, recipe):
     """Reference step: draw the minibatch of ``key`` and take one step, all in one graph."""
-    x_HxBxD, r_HxB = relu_net.sample_batch(data, key, recipe.batch_size)
-    batch = relu_net.Batches(x=x_HxBxD, xT=jnp.swapaxes(x_HxBxD, 1, 2), r=r_HxB)
-    return relu_net.step(state, batch, key, recipe)
+    x_HxBxD, r_HxB = relu_step.sample_batch(data, key, recipe.batch_size)
+    batch = relu_step.Batches(x=x_HxBxD, xT=jnp.swapaxes(x_HxBxD, 1, 2), r=r_HxB)
+    return relu_step.step(state, batch, key, recipe)
 
 
 def with_teacher(prepared, key, units=24):
@@ -69,14 +69,14 @@ def test_golden_one_step():
     index = jnp.asarray([(p, t) for p in range(2) for t in range(2, 12)], jnp.int32)
     residual = jnp.asarray(np.cos(0.5 * np.arange(20 * 6, dtype=np.float32)).reshape(20, 6))
     D = 3 * 15
-    data = relu_net.TrainData(xy=xy, index=index, residual=residual, mean_D=jnp.zeros(D), inv_std_D=jnp.ones(D),
-                              target_std_H=jnp.ones(6), num_lags=2)
+    data = relu_step.TrainData(xy=xy, index=index, residual=residual, mean_D=jnp.zeros(D), inv_std_D=jnp.ones(D),
+                               target_std_H=jnp.ones(6), num_lags=2)
     recipe = dataclasses.replace(RECIPE, hidden_units=8, batch_size=4, warmup_steps=0)
     heads = relu.init_exemplar(jax.random.PRNGKey(0), features.flat_window(xy, index, 2), 8, unit_gain=True)
-    state = relu_net.init_state(heads, recipe)
+    state = relu_step.init_state(heads, recipe)
     step = jax.jit(train_step, static_argnames=("recipe",))
     state, metrics = step(state, data, jax.random.PRNGKey(42), recipe)
-    _, r_HxB = relu_net.sample_batch(data, jax.random.PRNGKey(42), 4)
+    _, r_HxB = relu_step.sample_batch(data, jax.random.PRNGKey(42), 4)
     np.testing.assert_allclose(np.asarray(metrics["loss"]), np.mean(np.asarray(r_HxB) ** 2, -1), rtol=1e-6)  # η = 0
     state, metrics = step(state, data, jax.random.PRNGKey(43), recipe)  # w ≠ 0 now: W moves too
     np.testing.assert_allclose(np.asarray(metrics["loss"]), GOLDEN_MSE, rtol=1e-5)
@@ -100,13 +100,13 @@ def _random_problem(key, H=6, B=16, D=45, N=12):
 def test_hand_written_gradient_equals_autodiff():
     heads, x, r = _random_problem(jax.random.PRNGKey(5))
     want, want_mse = jax.grad(loss_fn, has_aux=True)(heads, x, r)
-    got, mse = relu_net.loss_grads(heads, heads["W"], x, jnp.swapaxes(x, 1, 2), r)
+    got, mse = relu_step.loss_grads(heads, heads["W"], x, jnp.swapaxes(x, 1, 2), r)
     np.testing.assert_allclose(np.asarray(mse), np.asarray(want_mse), rtol=1e-6)
     for k in want:
         np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-4, atol=1e-6, err_msg=k)
     # bf16 operands (fp32 accumulation): the same gradient to bf16's ~3 significant digits
     xb = x.astype(jnp.bfloat16)
-    got, mse = relu_net.loss_grads(heads, heads["W"].astype(jnp.bfloat16), xb, jnp.swapaxes(xb, 1, 2), r)
+    got, mse = relu_step.loss_grads(heads, heads["W"].astype(jnp.bfloat16), xb, jnp.swapaxes(xb, 1, 2), r)
     for k in want:
         rel = float(jnp.linalg.norm(got[k] - want[k]) / jnp.linalg.norm(want[k]))
         assert 0 < rel < 2e-2, (k, rel)  # > 0: the bf16 path really rounds
@@ -118,8 +118,8 @@ def _toy_data(num_parts=3, length=40, num_lags=4, seed=0):
     index = jnp.asarray([(p, t) for p in range(num_parts) for t in range(num_lags, length)], jnp.int32)
     residual = jnp.asarray(rng.standard_normal((index.shape[0], 6)), jnp.float32)
     D = (num_lags + 1) * 15
-    return relu_net.TrainData(xy=xy, index=index, residual=residual, mean_D=jnp.zeros(D), inv_std_D=jnp.ones(D),
-                              target_std_H=jnp.ones(6), num_lags=num_lags)
+    return relu_step.TrainData(xy=xy, index=index, residual=residual, mean_D=jnp.zeros(D), inv_std_D=jnp.ones(D),
+                               target_std_H=jnp.ones(6), num_lags=num_lags)
 
 
 def test_chunked_draws_replay_the_same_steps(monkeypatch):
@@ -128,14 +128,14 @@ def test_chunked_draws_replay_the_same_steps(monkeypatch):
     recipe = dataclasses.replace(RECIPE, hidden_units=8, batch_size=8, warmup_steps=0)
     heads = relu.init_exemplar(jax.random.PRNGKey(0), features.flat_window(data.xy, data.index, 4), 8, unit_gain=True)
     key = jax.random.PRNGKey(3)
-    whole, m_whole = relu_net.advance(relu_net.init_state(heads, recipe), data, key, recipe, 7)
-    monkeypatch.setattr(relu_net, "DRAW_STEPS", 3)
-    blocks, m_blocks = relu_net.advance(relu_net.init_state(heads, recipe), data, key, recipe, 7)
+    whole, m_whole = relu_step.advance(relu_step.init_state(heads, recipe), data, key, recipe, 7)
+    monkeypatch.setattr(relu_step, "DRAW_STEPS", 3)
+    blocks, m_blocks = relu_step.advance(relu_step.init_state(heads, recipe), data, key, recipe, 7)
     assert m_blocks["loss"].shape == (7, 6)
     np.testing.assert_array_equal(np.asarray(m_blocks["loss"]), np.asarray(m_whole["loss"]))
     for a, b in zip(jax.tree.leaves(whole.params), jax.tree.leaves(blocks.params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    state = relu_net.init_state(heads, recipe)
+    state = relu_step.init_state(heads, recipe)
     step = jax.jit(train_step, static_argnames=("recipe",))
     for s in range(7):
         state, m = step(state, data, jax.random.fold_in(key, s), recipe)
@@ -149,7 +149,7 @@ def test_bf16_matmuls_track_fp32_and_keep_fp32_parameters():
     runs = {}
     for dtype in ("float32", "bfloat16"):
         recipe = dataclasses.replace(RECIPE, hidden_units=16, batch_size=8, warmup_steps=0, matmul_dtype=dtype)
-        runs[dtype] = relu_net.advance(relu_net.init_state(heads, recipe), data, jax.random.PRNGKey(1), recipe, 30)
+        runs[dtype] = relu_step.advance(relu_step.init_state(heads, recipe), data, jax.random.PRNGKey(1), recipe, 30)
     (_, m32), (s16, m16) = runs["float32"], runs["bfloat16"]
     assert all(a.dtype in (jnp.float32, jnp.int32) for a in jax.tree.leaves((s16.params, s16.opt_state)))  # fp32
     np.testing.assert_allclose(np.asarray(m16["loss"]), np.asarray(m32["loss"]), rtol=3e-2)
@@ -159,15 +159,15 @@ def test_bf16_matmuls_track_fp32_and_keep_fp32_parameters():
 def test_a_backend_without_bf16_matmuls_falls_back_to_fp32(monkeypatch):
     data = _toy_data()
     recipe = dataclasses.replace(RECIPE, hidden_units=8, batch_size=8, matmul_dtype="bfloat16")
-    state = relu_net.init_state(relu.init_gaussian(jax.random.PRNGKey(0), 75, 8, 0.1), recipe)
-    assert relu_net.runnable_recipe(recipe, state, data, jax.random.PRNGKey(0)) is recipe  # this CPU runs bf16
+    state = relu_step.init_state(relu.init_gaussian(jax.random.PRNGKey(0), 75, 8, 0.1), recipe)
+    assert relu_step.runnable_recipe(recipe, state, data, jax.random.PRNGKey(0)) is recipe  # this CPU runs bf16
 
     def unsupported(*args, **kwargs):
         raise jax.errors.JaxRuntimeError("UNIMPLEMENTED: Unsupported element type for DotThunk::Execute")
 
-    monkeypatch.setattr(relu_net, "scan_steps", unsupported)
+    monkeypatch.setattr(relu_step, "scan_steps", unsupported)
     with pytest.warns(UserWarning, match="float32 matmuls instead"):
-        got = relu_net.runnable_recipe(recipe, state, data, jax.random.PRNGKey(0))
+        got = relu_step.runnable_recipe(recipe, state, data, jax.random.PRNGKey(0))
     assert got.matmul_dtype == "float32" and dataclasses.replace(got, matmul_dtype="bfloat16") == recipe
 
 
@@ -189,19 +189,19 @@ def test_tiny_run_trains_and_beats_quadratic_lag(prepared, tmp_path):
 
 @pytest.fixture(scope="module")
 def data(prepared):
-    _, train_data, val_data = relu_net.prepare_data(prepared, RECIPE)
+    _, train_data, val_data = relu_data.prepare_data(prepared, RECIPE)
     return train_data, val_data
 
 
 def _start(train_data, recipe, seed):
-    return relu_net.init_state(relu_net.init_heads(train_data, recipe, jax.random.PRNGKey(seed)), recipe)
+    return relu_step.init_state(relu_data.init_heads(train_data, recipe, jax.random.PRNGKey(seed)), recipe)
 
 
 def _train(data, recipe, key, directory, resume=False, on_chunk=None, identity=None):
     train_data, val_data = data
     ckpt = Checkpoints(directory, identity or {"config": dataclasses.asdict(recipe)}, max_to_keep=recipe.max_to_keep,
                        resume=resume)
-    return loop.train(relu_net.Trainer(recipe, train_data, val_data), _start(train_data, recipe, 7), key,
+    return loop.train(relu_fit.Trainer(recipe, train_data, val_data), _start(train_data, recipe, 7), key,
                       checkpoints=ckpt, progress=False, on_chunk=on_chunk)
 
 
@@ -231,7 +231,7 @@ def test_nan_guard_stops_and_keeps_the_last_finite_state(data, tmp_path):
     train_data, val_data = data
     recipe = dataclasses.replace(RECIPE, optimizer="momentum", schedule="halve", learning_rate=1e8)
     with pytest.raises(loop.TrainingDiverged, match="diverged") as err:
-        loop.train(relu_net.Trainer(recipe, train_data, val_data), _start(train_data, recipe, 0),
+        loop.train(relu_fit.Trainer(recipe, train_data, val_data), _start(train_data, recipe, 0),
                    jax.random.PRNGKey(0), checkpoints=Checkpoints(tmp_path / "c", {}, max_to_keep=2, resume=False),
                    progress=False)
     assert all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree.leaves(err.value.state.params))

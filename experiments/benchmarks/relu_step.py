@@ -7,7 +7,7 @@ gradient is never formed (p is data). FLOP/s = that work / measured step time;
 "% of roofline" divides by a jitted fp32 2048³ matmul measured in the same run.
 
 Rows (each a full step: batch draw, forward, backward, optimiser update), all
-:func:`helijax.training.relu_net.advance` as ``helijax fit`` runs it:
+:func:`helijax.training.relu_step.advance` as ``helijax fit`` runs it:
   library_paper          the paper recipe (SGD momentum), bf16 matmul operands, fp32 accumulation;
                          "% of roofline paired" divides each timed call by a roofline sample
                          taken just before it
@@ -36,7 +36,7 @@ import numpy as np
 from helijax import configs, features, training
 from helijax.data import pipeline
 from helijax.models import relu
-from helijax.training import relu_net
+from helijax.training import relu_data, relu_step
 
 H = relu.NUM_HEADS
 F = features.row_size(4)  # a helicopter's feature row: 7 + 2 · 4
@@ -116,18 +116,18 @@ def model_shape_matmuls(B, D, N, reps):
 
 
 def library_variant(B, D, N, scan, reps, recipe_name="paper", matmul_dtype=None):
-    """helijax.training.relu_net.advance on a synthetic data set (draws its own minibatches), as ``helijax fit``."""
+    """helijax.training.relu_step.advance on a synthetic data set (draws its own minibatches), as ``helijax fit``."""
     num_lags = D // F - 1
     split = synthetic_split(40, 400, num_lags)
     recipe = configs.relu_recipe(recipe_name, hidden_units=N, batch_size=B, chunk=scan)
     if matmul_dtype is not None:
         recipe = dataclasses.replace(recipe, matmul_dtype=matmul_dtype)
     D_ = (num_lags + 1) * F
-    data = relu_net.TrainData(xy=split.xy, index=jnp.asarray(split.index), residual=jnp.asarray(
+    data = relu_step.TrainData(xy=split.xy, index=jnp.asarray(split.index), residual=jnp.asarray(
         np.asarray(split.f)[split.index[:, 0], split.index[:, 1]]), mean_D=jnp.zeros(D_), inv_std_D=jnp.ones(D_),
         target_std_H=jnp.ones(6), num_lags=num_lags)
-    state = relu_net.init_state(relu.init_gaussian(jax.random.PRNGKey(0), D_, N, 0.01), recipe)
-    run = lambda s, k: relu_net.advance(s, data, k, recipe, scan)[0]  # noqa: E731
+    state = relu_step.init_state(relu.init_gaussian(jax.random.PRNGKey(0), D_, N, 0.01), recipe)
+    run = lambda s, k: relu_step.advance(s, data, k, recipe, scan)[0]  # noqa: E731
     name = f"library_{recipe_name}" + ("" if matmul_dtype is None else f"_{matmul_dtype}")
     ts, roofs = _time_calls(run, state, scan, reps, roof=lambda: roofline(2048, 3))
     ratios = [_flop_per_step(B, D, N) / t / 1e9 / r for t, r in zip(ts, roofs, strict=True)]
@@ -151,15 +151,15 @@ def paper_fit_memory(N, steps, length=951):
     wall = time.perf_counter() - t
     t = time.perf_counter()
     D_ = (num_lags + 1) * F
-    val = relu_net.make_train_data(prepared.splits["val"], relu.base_fit(prepared), np.zeros(D_, np.float32),
-                                   np.ones(D_, np.float32))
+    val = relu_data.make_train_data(prepared.splits["val"], relu.base_fit(prepared), np.zeros(D_, np.float32),
+                                    np.ones(D_, np.float32))
     t_prep = time.perf_counter() - t
     heads = relu.init_gaussian(jax.random.PRNGKey(0), D_, N, 0.01)
     val_s = {}
     for dtype in ("float32", recipe.matmul_dtype):
-        relu_net.residual_rms(heads, val, matmul_dtype=dtype).block_until_ready()
+        relu_step.residual_rms(heads, val, matmul_dtype=dtype).block_until_ready()
         t = time.perf_counter()
-        relu_net.residual_rms(heads, val, matmul_dtype=dtype).block_until_ready()
+        relu_step.residual_rms(heads, val, matmul_dtype=dtype).block_until_ready()
         val_s[dtype] = time.perf_counter() - t
     return {"train_examples": prepared.splits["train"].num_examples,
             "val_examples": prepared.splits["val"].num_examples, "fit_steps": steps, "fit_wall_s": wall,

@@ -36,7 +36,7 @@ from helijax.sim import cache
 from helijax.sweeps import keep_training_parts
 from helijax.training import fit as fit_model
 from helijax.training import mlp as mlp_training
-from helijax.training import relu_deep, relu_net
+from helijax.training import relu_deep, relu_fit
 
 AIRFRAMES = ("n9", "rmax", "450")
 SCALING_FRACTIONS = (0.06, 0.25, 1.0)
@@ -61,7 +61,7 @@ def timed_fit(name: str, prepared, config, key) -> dict:
     ticks = {}
     t0 = time.perf_counter()
     on_chunk = lambda step: ticks.__setitem__(step, time.perf_counter() - t0)  # noqa: E731
-    fitter = {"relu-net": relu_net.fit, "relu-deep": relu_deep.fit, "mlp": mlp_training.fit}[name]
+    fitter = {"relu-net": relu_fit.fit, "relu-deep": relu_deep.fit, "mlp": mlp_training.fit}[name]
     params, report = fitter(pipeline.without_fits(prepared), config, key, progress=False, on_chunk=on_chunk)
     fit_s = time.perf_counter() - t0
     start_s = getattr(report, "setup_s", None) or math.nan  # when the untrained start was ready (relu-net says)

@@ -3,10 +3,10 @@
     params, report = training.fit("relu-net", prepared, configs.fast_recipe(), key,
                                   checkpoint_dir="run/checkpoints", resume=False)
 
-Trainers: :mod:`.relu_net` (the paper's six heads), :mod:`.relu_deep`,
-:mod:`.multistep` (K-step fine-tunes of relu-deep and relu-net; ``relu-net-ms`` is relu-net fitted, then
-fine-tuned). All share :mod:`.loop`,
-:mod:`.optim` and :mod:`.checkpoints`.
+Trainers: :mod:`.relu_fit` (the paper's six heads: its data :mod:`.relu_data`, its step :mod:`.relu_step`,
+its plan :mod:`.relu_budget`), :mod:`.relu_deep`, :mod:`.multistep` (K-step fine-tunes of relu-deep and relu-net;
+``relu-net-ms`` is relu-net fitted, then fine-tuned), :mod:`.mlp`. All share :mod:`.loop`, :mod:`.optim` and
+:mod:`.checkpoints`.
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ from helijax.configs import DeepConfig, LinearConfig, MLPConfig, ReluMultistepRe
 from helijax.data import pipeline
 from helijax.errors import HelijaxError
 from helijax.models import linear
-from helijax.training import mlp, multistep, relu_deep, relu_net
+from helijax.training import mlp, multistep, relu_deep, relu_fit
 from helijax.training.checkpoints import Checkpoints
-from helijax.training.relu_net import FitReport
+from helijax.training.loop import FitReport
 
 DEFAULT_CONFIGS = {"relu-net": fast_recipe, "relu-net-ms": ReluMultistepRecipe, "relu-deep": DeepConfig,
                    "mlp": MLPConfig}
@@ -63,7 +63,7 @@ def fit(name: str, prepared, config=None, key=None, *, checkpoint_dir=None, resu
     if checkpoint_dir is not None:
         checkpoints = Checkpoints(checkpoint_dir, run_identity(name, prepared, config),
                                   max_to_keep=config.max_to_keep, resume=resume)
-    fitters = {"relu-net": relu_net.fit, "relu-net-ms": fit_relu_ms, "relu-deep": relu_deep.fit, "mlp": mlp.fit}
+    fitters = {"relu-net": relu_fit.fit, "relu-net-ms": fit_relu_ms, "relu-deep": relu_deep.fit, "mlp": mlp.fit}
     if name not in fitters:
         raise HelijaxError(f"no trainer for model '{name}'")
     if plan is not None and name not in ("relu-net", "relu-net-ms"):
@@ -83,7 +83,7 @@ def fit_relu_ms(prepared, config: ReluMultistepRecipe, key, *, checkpoints=None,
     validation RMS.
     """
     k_fit, k_tune = jax.random.split(key)
-    params, one_step = relu_net.fit(prepared, config.recipe, k_fit, checkpoints=checkpoints, progress=progress,
+    params, one_step = relu_fit.fit(prepared, config.recipe, k_fit, checkpoints=checkpoints, progress=progress,
                                     plan=plan)
     tuned, report = multistep.fine_tune_relu(params, prepared, config.multistep, k_tune, progress=progress)
     report.config = config

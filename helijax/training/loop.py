@@ -125,6 +125,19 @@ class TrainResult:
 
 
 @dataclasses.dataclass
+class FitReport:
+    """Side information of a fit: the recipe that ran, validation per group and the training history."""
+
+    config: object
+    best_val: list
+    best_step: list
+    history: list
+    resumed_from: int | None
+    choice: dict | None = None  # what was chosen on validation before or instead of training (relu-net)
+    setup_s: float | None = None  # wall seconds from the call to the first training step (base, init, ridge)
+
+
+@dataclasses.dataclass
 class _Best:
     params: Any
     score: np.ndarray

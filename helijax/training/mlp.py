@@ -25,9 +25,8 @@ import numpy as np
 
 from helijax.configs import MLPConfig
 from helijax.models import base_choice, mlp, one_step_rms
-from helijax.training.loop import TrainState, apply_gradients, init_state, train
+from helijax.training.loop import FitReport, TrainState, apply_gradients, init_state, train
 from helijax.training.relu_deep import OneStepTrainer, sample_batch
-from helijax.training.relu_net import FitReport
 
 
 def loss(net, params: mlp.MLPParams, win_BxWxF, f_Bx6):

@@ -40,9 +40,8 @@ from helijax import features
 from helijax.configs import MultistepConfig
 from helijax.data import pipeline
 from helijax.models import deep, linear, relu, stepping
-from helijax.training.loop import Schedule, TrainingDiverged, TrainState, apply_gradients, init_state, train
+from helijax.training.loop import FitReport, Schedule, TrainingDiverged, TrainState, apply_gradients, init_state, train
 from helijax.training.relu_deep import chunk_key, train_from
-from helijax.training.relu_net import FitReport
 
 
 def train_data(split) -> dict:

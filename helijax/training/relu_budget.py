@@ -47,12 +47,14 @@ import os
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from helijax import outputs
 from helijax.configs import ReluRecipe
 from helijax.errors import HelijaxError
-from helijax.training import relu_ridge
+from helijax.models import relu
+from helijax.training import relu_ridge, relu_step
 
 UNIT_FRACTIONS = (1.0, 0.4, 0.2)  # n tried, as fractions of recipe.hidden_units (largest first)
 TIMED_STEPS = 50  # wall-clock plans: steps of the one timed trial call (compiled ahead of time, thrown away)
@@ -206,3 +208,163 @@ def plan_of_run(path: str) -> dict:
         raise HelijaxError(f"{file}: records no relu-net plan (fit.choice.budget); only a planned relu-net fit "
                            "(the fast recipe, or --budget-s) can be replayed")
     return plan
+
+
+# ----------------------------------------------------------------------------- the plan of one fit
+
+
+def plan_budget(heads, data, val_train, val, recipe: ReluRecipe, key, run_key, started: float, checkpoints=None,
+                mesh=None, replay: dict | None = None) -> dict:
+    """The run this module plans within ``recipe.work_budget`` (or ``recipe.budget_s`` seconds from
+    ``started``): ``-> {"recipe", "heads", "l2" [H] or None, "record"}``.
+
+    A resumed run (``checkpoints`` holding a plan) and ``replay`` (a recorded plan)
+    replay the saved N, steps and dtype; λ comes from the same ridge table.
+    """
+    recipe = dataclasses.replace(recipe, steps=step_cap(recipe, data.index.shape[0]))
+    counts = unit_grid(recipe.hidden_units)
+    saved = load_plan(checkpoints)
+    if saved is None and replay is not None:
+        saved = dict(replay, replayed=True)
+    clock = None
+    if saved is not None:
+        _check_replayable(saved, counts)
+        recipe = dataclasses.replace(recipe, matmul_dtype=saved["matmul_dtype"])
+        affordable_n = tuple(int(c) for c in saved["ridge_counts"])
+        steps_at = lambda n: int(saved["steps"])  # noqa: E731
+    elif recipe.budget_s is not None:
+        clock = _Clock(heads, counts[-1], data, val_train, val, recipe, run_key, started, mesh)
+        affordable_n = affordable(counts, clock.steps_at, recipe)
+        steps_at = clock.steps_at
+    else:
+        steps_at = lambda n: steps_for_work(recipe.work_budget, n, recipe)  # noqa: E731
+        affordable_n = affordable(counts, steps_at, recipe)
+    n, table, pick_H = affordable_n[0] if saved is None else int(saved["hidden_units"]), None, None
+    if val_train is not None:  # validation's choice among the affordable n (the data may want fewer units)
+        k, _, table = choose_capacity(truncate(heads, affordable_n[0]), data, val_train,
+                                      dataclasses.replace(recipe, hidden_units=affordable_n[0]), key,
+                                      data.target_std_H, counts=affordable_n)
+        n = affordable_n[k] if saved is None else n
+        pick_H = table["pick"][affordable_n.index(n)] if saved is None else _recorded_pick(saved, recipe)
+    steps = steps_at(n)
+    heads, l2_H, lam_H = _planned_heads(truncate(heads, n), table, affordable_n, n, pick_H, recipe)
+    if saved is not None:
+        record = saved
+    else:
+        record = Plan(
+            budget="work" if clock is None else "time", hidden_units=int(n), steps=int(steps),
+            lam=tuple(float(v) for v in lam_H),
+            l2=tuple(float(v) for v in (np.zeros(relu.NUM_HEADS) if l2_H is None else np.asarray(l2_H))),
+            unit_counts=tuple(int(c) for c in counts), ridge_counts=tuple(int(c) for c in affordable_n),
+            ridge_val_rms=[] if table is None else np.asarray(table["rms_f"]).tolist(),
+            ridge_overall=[] if table is None else np.asarray(table["overall"]).tolist(),
+            matmul_dtype=recipe.matmul_dtype, work=float(steps * recipe.batch_size * n),
+            step_ms={} if clock is None else clock.step_ms(),
+            planned_s=None if clock is None else float(clock.left_s()),
+            planned_at_s=None if clock is None else float(time.perf_counter() - started),
+            deadline_s=None).as_dict()
+    return {"recipe": planned_recipe(recipe, n, steps), "heads": heads, "l2": l2_H, "record": record}
+
+
+def _recorded_pick(saved: dict, recipe: ReluRecipe) -> np.ndarray:
+    """``[H]`` index into ``recipe.ridge_lambdas`` of each head's recorded λ (a replay keeps the plan's λ)."""
+    grid = [float(v) for v in recipe.ridge_lambdas]
+    missing = [v for v in saved["lam"] if float(v) not in grid]
+    if missing:
+        raise HelijaxError(f"the recorded plan's ridge λ {missing} are not in this recipe's grid {grid}")
+    return np.asarray([grid.index(float(v)) for v in saved["lam"]])
+
+
+def _check_replayable(saved: dict, counts: tuple) -> None:
+    if tuple(saved.get("unit_counts", ())) != counts:
+        raise HelijaxError(f"the recorded plan chose among N = {list(saved.get('unit_counts', []))}, this recipe's "
+                           f"grid is {list(counts)}: replay it with the --hidden-units it was planned with")
+
+
+class _Clock:
+    """The opt-in wall-clock budget's costs: the steps that fit at n, from timed trials (each n timed once)."""
+
+    def __init__(self, heads, smallest: int, data, val_train, val, recipe: ReluRecipe, run_key, started, mesh=None):
+        self.heads, self.data, self.val_train, self.recipe = heads, data, val_train, recipe
+        self.run_key, self.started, self.mesh = run_key, started, mesh
+        self.timing = {}
+        self._time(smallest)
+        self.final_s = _final_check_s(self.timing[smallest][1], val_train, val)
+
+    def _time(self, n: int) -> None:
+        if n not in self.timing:
+            self.timing[n] = _timed_trial(self.heads, n, self.data, self.val_train, self.recipe, self.run_key,
+                                          self.mesh)
+
+    def per_step_s(self, n: int) -> float:
+        """Seconds per step at n, its share of the validation checks included."""
+        step_s, check_s = self.timing[n]
+        return step_s + check_s / min(self.recipe.eval_every, self.recipe.steps)
+
+    def left_s(self) -> float:
+        return self.recipe.budget_s - (time.perf_counter() - self.started) - self.final_s
+
+    def steps_at(self, n: int) -> int:
+        """The steps that fit at n in what is left; an n whose cost, extrapolated as fixed + per unit from the
+        two largest n timed, misses the need by more than ``EXTRAPOLATION_SLACK`` is not timed (0)."""
+        if n not in self.timing:
+            below = sorted(self.timing)[-2:]
+            if len(below) == 2:
+                (n0, n1), (t0, t1) = below, [self.per_step_s(c) for c in below]
+                guess = t1 + (t1 - t0) * (n - n1) / (n1 - n0)
+                need = self.recipe.budget_min_fraction * self.recipe.steps
+                if steps_within(self.left_s(), guess, self.recipe) < EXTRAPOLATION_SLACK * need:
+                    return 0
+            self._time(n)
+        return steps_within(self.left_s(), self.per_step_s(n), self.recipe)
+
+    def step_ms(self) -> dict:
+        return {int(n): 1e3 * self.per_step_s(n) for n in self.timing}
+
+
+def _final_check_s(check_s: float, val_train, val) -> float:
+    """The final fp32 check on the whole validation split, from the time of one check on the subsample."""
+    if val_train is None:
+        return 0.0
+    return check_s * FINAL_CHECK_FACTOR * val.index.shape[0] / val_train.index.shape[0]
+
+
+def _planned_heads(heads, table, counts, n: int, pick_H, recipe: ReluRecipe):
+    """``-> (heads, l2 [H] or None, λ [H])``: the n-unit layer with its ridge output layer (``output_init``) and
+    the ridge's penalty λ · mean unit power, per head; without validation: as drawn, no penalty."""
+    if table is None:
+        return heads, None, np.full(relu.NUM_HEADS, min(recipe.ridge_lambdas))
+    k = counts.index(n)
+    lam_H = np.asarray(recipe.ridge_lambdas, float)[pick_H]
+    l2_H = jnp.asarray(lam_H * table["power"][:, :n].mean(axis=1), jnp.float32)
+    if recipe.output_init == "ridge":
+        wb_HxM = table["wb"][k][pick_H, np.arange(relu.NUM_HEADS)]
+        ok_H = jnp.all(jnp.isfinite(wb_HxM), axis=-1)  # a head no λ could solve starts at η = 0
+        wb_HxM = jnp.where(ok_H[:, None], wb_HxM, 0.0)
+        heads = dict(heads, w=wb_HxM[:, :n], b=wb_HxM[:, -1])
+    return heads, l2_H, lam_H
+
+
+def _timed_trial(heads, n: int, data, val_train, recipe: ReluRecipe, run_key, mesh=None):
+    """``-> (seconds per step, seconds per validation check)`` at n, timed on thrown-away calls (drawing the
+    minibatches included)."""
+    trial = planned_recipe(recipe, n, recipe.steps)
+    state = relu_step.init_state(truncate(heads, n), trial)
+    step_s = _warm_step_s(state, data, trial, run_key, mesh)
+    check_s = 0.0
+    if val_train is not None:
+        check_s = time_step(lambda: relu_step.residual_rms(state.params, val_train, matmul_dtype=trial.matmul_dtype))
+    return step_s, check_s
+
+
+def _warm_step_s(state, data, recipe: ReluRecipe, run_key, mesh=None) -> float:
+    """Seconds per step of one call drawing and scanning ``TIMED_STEPS`` minibatches, both compiled ahead of
+    time, so that the one call timed is warm and no steps run only to compile."""
+    length = TIMED_STEPS
+    draw = relu_step.draw_batches.lower(data, run_key, state.step, batch_size=recipe.batch_size, length=length,
+                                        dtype=recipe.matmul_dtype).compile()
+    scan = relu_step.scan_steps.lower(state, draw.out_info, recipe=recipe, mesh=mesh).compile()
+    t0 = time.perf_counter()
+    jax.block_until_ready(scan(state, draw(data, run_key, state.step)))
+    return (time.perf_counter() - t0) / length
+

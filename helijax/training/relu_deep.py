@@ -25,8 +25,7 @@ import numpy as np
 from helijax import features
 from helijax.configs import DeepConfig
 from helijax.models import deep, one_step_rms
-from helijax.training.loop import Schedule, TrainState, apply_gradients, init_state, train
-from helijax.training.relu_net import FitReport
+from helijax.training.loop import FitReport, Schedule, TrainState, apply_gradients, init_state, train
 
 
 def one_step_loss(params, win_BxWxF, f_Bx6):

@@ -11,7 +11,7 @@ so one grid serves every head and data set; it is chosen per head on a fixed val
 subsample. The normal equations are accumulated over chunks of windows (bf16 operands,
 fp32 sums, six heads at once), so no activation matrix of the whole split is ever held.
 
-This is block 2 of the descent started in closed form: training (:mod:`.relu_net`) can
+This is block 2 of the descent started in closed form: training (:mod:`.relu_fit`) can
 start from it, or stop at it where validation says nothing better is found.
 
 Axis legend: H heads (6), E examples, D window width, N hidden units (N + 1 with the bias), L λ values.
@@ -129,7 +129,7 @@ def fit_output_layer(heads, data, val, lambdas, train_rows, val_rows, dtype: str
     """Per head, the ridge output layer of the λ in ``lambdas`` with the lowest RMS on ``val_rows`` of ``val``.
 
     ``heads`` hold W, B (their w, b are ignored); ``data``/``val`` are relu-net's
-    :class:`~helijax.training.relu_net.TrainData`. Without validation the smallest λ is taken.
+    :class:`~helijax.training.relu_step.TrainData`. Without validation the smallest λ is taken.
     """
     G, c = normal_equations(heads, data, train_rows, dtype)
     wb_LxHxM = jnp.stack([solve(G, c, float(lam)) for lam in lambdas])
