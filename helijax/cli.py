@@ -82,7 +82,8 @@ def main(argv=None) -> int:
             warnings.showwarning = _one_line_warning
             return int(args.run(args) or 0)
     except HelijaxError as e:
-        print(f"helijax {args.command}: error: {e}", file=sys.stderr)
+        for line in str(e).splitlines() or [""]:  # a config error holds one line per setting out of its domain
+            print(f"helijax {args.command}: error: {line}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"helijax {args.command}: interrupted", file=sys.stderr)

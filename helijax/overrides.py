@@ -7,8 +7,8 @@ current value: a number for a number (an int field takes only whole numbers), a
 bool for a bool, a list for a tuple (stored as a tuple), and anything the field's
 annotation names where it is None today. Every refusal is one
 :class:`~helijax.errors.HelijaxError` naming the path. The tree is rebuilt with
-``dataclasses.replace``, so the result is a new frozen config; its own
-``validate()`` (where it has one) then checks the values' domains.
+``dataclasses.replace``, so the result is a new frozen config; ``validate()`` then
+checks every value's domain (:mod:`helijax.config_domains`).
 """
 
 from __future__ import annotations
@@ -20,26 +20,15 @@ import json
 from helijax.errors import HelijaxError
 
 
-def apply(config, assignments=()):
-    """``config`` with every ``path=value`` of ``assignments`` set, in order (see the module docstring)."""
+def apply(config, assignments=(), rate_hz: float | None = None):
+    """``config`` with every ``path=value`` of ``assignments`` set, in order, then its whole tree checked
+    (:mod:`helijax.config_domains`; durations at ``rate_hz``, default the tree's protocol's): a value outside its
+    domain is refused here, before any work, in one line naming its path."""
     for assignment in assignments:
         path, text = split(assignment)
         config = _set(config, path.split("."), text, path)
-        try:
-            _validate_all(config)
-        except HelijaxError as err:
-            raise HelijaxError(f"--set {path}: {err}") from None
-    return config
-
-
-def _validate_all(config) -> None:
-    """Every config in the tree with a ``validate()`` checks its values (a StudyConfig's groups included)."""
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        if dataclasses.is_dataclass(value):
-            _validate_all(value)
-    if hasattr(config, "validate"):
-        config.validate()
+    # checked once at the end: settings that constrain each other may be changed in any order
+    return config.validate(rate_hz) if hasattr(config, "validate") else config
 
 
 def split(assignment: str) -> tuple[str, str]:

@@ -150,7 +150,7 @@ def test_the_base_is_the_configured_closed_form_fit(prep, base, tmp_path):
 
 
 def test_config_validation():
-    with pytest.raises(HelijaxError, match="relu-deep base must be one of quadratic-lag, auto"):
+    with pytest.raises(HelijaxError, match='config: base = "linear-accel": must be one of quadratic-lag, auto'):
         DeepConfig(base="linear-accel").validate()
-    with pytest.raises(HelijaxError, match="relu-deep heads must be one of shared, six, not 'seven'"):
+    with pytest.raises(HelijaxError, match='config: heads = "seven": must be one of shared, six$'):
         DeepConfig(heads="seven").validate()

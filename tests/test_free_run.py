@@ -47,7 +47,7 @@ def test_an_unresolved_envelope_is_a_named_error(prep):
     with pytest.raises(Exception, match="resolve the config with helijax.rollout.with_envelope"):
         rollout.rollout_parts(linear.predict_window, training.fit("linear-accel", prep)[0], prep.splits["test"],
                               configs.RolloutConfig(horizon_s=1.0))
-    with pytest.raises(Exception, match="envelope multiple must be a finite number ≥ 1"):
+    with pytest.raises(Exception, match=r"config: envelope_multiple = 0.5: must be a number in \[1, inf\)"):
         rollout.with_envelope(configs.RolloutConfig(envelope_multiple=0.5), prep.splits["train"])
 
 
@@ -155,9 +155,9 @@ def test_relu_bases_by_name(prep):
                                                                         .coef, np.float32))
     auto = relu.base_fit(prep, base="auto")
     assert "one_step_choice" in auto.info_dict() and auto.coef.dtype == np.float32
-    with pytest.raises(Exception, match="base must be one of"):
+    with pytest.raises(Exception, match='config: base = "free-run": must be one of quadratic-lag, auto, auto-one-step'):
         configs.tiny_recipe(base="free-run").validate()
-    with pytest.raises(Exception, match="one-step weight must lie in"):
+    with pytest.raises(Exception, match=r"config: base_choice.one_step_weight = 2.0: must be a number in \[0, 1\]"):
         configs.tiny_recipe(base_choice=configs.BaseChoice(one_step_weight=2.0)).validate()
 
 

@@ -1,6 +1,6 @@
 """The house rules, read from the source with ``ast``: imports point down the layers, never in a cycle.
 
-Layers (README "What is where"): 0 errors, version, configs, overrides, outputs, text; 1 rotations,
+Layers (README "What is where"): 0 errors, version, configs, config_domains, overrides, outputs, text; 1 rotations,
 dynamics, features; 2 data, sim; 3 models; 4 training; 5 evaluation, rollout,
 runs, fitted; 6 study, report, plots, sweeps; 7 commands, cli. A module may
 import its own layer or lower ones. Function-local imports are only for heavy
@@ -14,7 +14,7 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "helijax"
 LAYERS = {
-    "errors": 0, "version": 0, "configs": 0, "outputs": 0, "text": 0, "overrides": 0,
+    "errors": 0, "version": 0, "configs": 0, "config_domains": 0, "outputs": 0, "text": 0, "overrides": 0,
     "rotations": 1, "dynamics": 1, "features": 1,
     "data": 2, "sim": 2,
     "models": 3,

@@ -64,7 +64,7 @@ def test_state_noise_changes_the_fit_and_zero_is_off(prep):
     val = prep.splits["val"]
     np.testing.assert_array_equal(_rms(again, val), _rms(plain, val))
     assert np.max(np.abs(_rms(noisy, val) - _rms(plain, val))) > 1e-4
-    with pytest.raises(HelijaxError, match="mlp state noise must be a finite fraction ≥ 0"):
+    with pytest.raises(HelijaxError, match="config: state_noise = -0.1: must be a finite number ≥ 0"):
         configs.tiny_mlp(state_noise=-0.1).validate()
 
 

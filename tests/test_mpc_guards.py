@@ -88,7 +88,7 @@ def test_a_guard_without_the_models_data_is_a_named_error(prep):
         guards.guarded(_model(prep), None, MpcGuard(stick_rate=True))
     model = _model(prep)
     assert guards.guarded(model, None, MpcGuard()) == (model, None)
-    with pytest.raises(HelijaxError, match="MPC stick guard must be one of box, data"):
+    with pytest.raises(HelijaxError, match='^config: sticks = "wide": must be one of box, data$'):
         MpcGuard(sticks="wide").validate()
 
 

@@ -28,7 +28,7 @@ def test_nested_paths_set_typed_values_and_leave_the_rest():
     ("relu_hidden_units=1.5", "--set relu_hidden_units: expects a whole number, got '1.5'"),
     ("fig6_hidden_units=10", "--set fig6_hidden_units: expects a JSON list such as [1, 2], got '10'"),
     ("mpc.ideal=yes", "--set mpc.ideal: expects true or false, got 'yes'"),
-    ("mpc.seeds=0", "--set mpc.seeds: seeds must be a positive integer (got 0)"),
+    ("mpc.seeds=0", "config: mpc.seeds = 0: must be an integer ≥ 2"),
     ("seeds", "--set 'seeds': expected PATH=VALUE"),
     ("name.upper=x", "--set name.upper: 'upper' is below a str value, not a setting"),
 ])

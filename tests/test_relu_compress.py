@@ -150,5 +150,5 @@ def test_compressed_model_rolls_out_and_differentiates_under_jit_and_vmap(compre
 def test_only_relu_net_compresses(prepared, relu_model):
     with pytest.raises(HelijaxError, match=r"only relu-net \(and relu-net-ms\) can be compressed \(got mlp\)"):
         fitted.compress(dataclasses.replace(relu_model, name="mlp"), prepared)
-    with pytest.raises(HelijaxError, match=r"relu compression ranks must be positive integers \(got \(0,\)\)"):
+    with pytest.raises(HelijaxError, match=r"^config: ranks = \[0\]: must be a non-empty list of positive integers$"):
         configs.ReluCompressConfig(ranks=(0,)).validate()
