@@ -2,6 +2,7 @@
 its path, the value and the domain; the presets pass; the CLI refuses with exit 2 and leaves nothing behind."""
 
 import dataclasses
+import json
 import typing
 
 import pytest
@@ -187,6 +188,28 @@ def test_durations_are_checked_at_the_trees_rate():
         quarter.validate(rate_hz=50.0)
     with pytest.raises(ConfigError, match=r"^config: val_start_stride_s = -1.0: must be null or positive seconds$"):
         configs.MultistepConfig(val_start_stride_s=-1.0).validate()
+
+
+def test_fit_and_mpc_take_the_same_set_and_print_config(tmp_path, capsys):
+    assert main(["mpc", "--config", "tiny", "--set", "seeds=3", "--set", "solver.iterations=4", "--print-config"]) == 0
+    tree = json.loads(capsys.readouterr().out)
+    assert (tree["seeds"], tree["solver"]["iterations"], tree["tasks"][0]["name"]) == (3, 4, "hover")
+    assert main(["mpc", "--config", "tiny", "--seeds", "5", "--set", "seeds=6", "--print-config"]) == 0
+    assert json.loads(capsys.readouterr().out)["seeds"] == 6  # --set after the flags
+    out = tmp_path / "mpc"
+    assert main(["mpc", "somewhere", "--config", "tiny", "--out", str(out), "--set", "solver.replan_hz=7"]) == 2
+    assert capsys.readouterr().err == ("helijax mpc: error: config: solver.replan_hz = 7.0: must be a rate in Hz "
+                                       "that divides rate_hz (50 Hz)\n")
+    assert not out.exists()
+    assert main(["mpc", "--config", "tiny"]) == 2
+    assert capsys.readouterr().err == "helijax mpc: error: mpc needs at least one RUN\n"
+    run = tmp_path / "run"
+    assert main(["fit", "relu-net", "--data", str(tmp_path / "nodata"), "--out", str(run), "--set",
+                 "learning_rate=-1"]) == 2
+    assert capsys.readouterr().err == "helijax fit: error: config: learning_rate = -1.0: must be a finite number > 0\n"
+    assert not run.exists()
+    assert main(["fit", "relu-net", "--rate", "40", "--set", "base_choice.start_stride_s=0.01", "--print-config"]) == 2
+    assert "(0.025 s)" in capsys.readouterr().err
 
 
 def test_the_names_configs_checks_are_the_tables_that_hold_them():

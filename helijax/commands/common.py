@@ -1,10 +1,13 @@
-"""What the subcommands share: argument types that name the flag, and loading prepared data."""
+"""What the subcommands share: argument types that name the flag, ``--set``/``--print-config``, and loading
+prepared data."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 
+from helijax import overrides
 from helijax.data import pipeline
 from helijax.data.dataset import load_dataset
 from helijax.errors import HelijaxError
@@ -37,6 +40,24 @@ positive_float = _bounded(float, 0.0, True, "> 0")
 nonnegative_float = _bounded(float, 0.0, False, "≥ 0")
 positive_int = _bounded(int, 1, False, "a positive integer")
 nonnegative_int = _bounded(int, 0, False, "an integer ≥ 0")
+
+
+def add_config_flags(parser, what: str, example: str) -> None:
+    """``--set PATH=VALUE`` (repeatable) and ``--print-config`` on ``parser``, for the config tree ``what``."""
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                        help=f"override one setting of {what}, e.g. --set {example} (repeatable; applied after the "
+                             "other flags; --print-config lists them); every setting is checked before any work")
+    parser.add_argument("--print-config", action="store_true",
+                        help=f"print {what} (the other flags and --set applied) as JSON and exit")
+
+
+def configured(config, args, rate_hz: float | None = None):
+    """``config`` with the command line's ``--set`` applied and its whole tree checked (durations at ``rate_hz``,
+    default its protocol's); printed as JSON when ``--print-config`` asks (the caller then exits 0)."""
+    config = overrides.apply(config, args.overrides, rate_hz)
+    if args.print_config:
+        print(json.dumps(overrides.tree(config), indent=1))
+    return config
 
 
 def prepare_data(directory, rate_hz: float, horizon_s: float, seed: int, split=None):

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import shutil
 import sys
@@ -21,8 +20,16 @@ import time
 
 import jax
 
-from helijax import configs, evaluation, models, outputs, overrides, runs, training
-from helijax.commands.common import nonnegative_float, nonnegative_int, positive_float, positive_int, prepare_data
+from helijax import configs, evaluation, models, outputs, runs, training
+from helijax.commands.common import (
+    add_config_flags,
+    configured,
+    nonnegative_float,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    prepare_data,
+)
 from helijax.errors import HelijaxError
 from helijax.training import relu_budget
 
@@ -129,11 +136,7 @@ def register(sub):
                    help=f"window horizon H, s (default {proto.horizon_s:g}, the paper's)")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the split by part, and of fitting")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
-                   help="override one field of the model's config after the flags, e.g. --set learning_rate=1e-3 "
-                        "or --set multistep.steps=200 for relu-net-ms (repeatable; --print-config lists them)")
-    p.add_argument("--print-config", action="store_true", help="print the model's config (flags and --set applied) "
-                   "as JSON and exit")
+    add_config_flags(p, "the model's config", "learning_rate=1e-3 (or multistep.steps=200 for relu-net-ms)")
     group = p.add_argument_group("model options (each names the models it applies to)")
     for flag, (dest, kwargs, applies, _) in OPTIONS.items():
         kwargs = dict(kwargs, help=f"{', '.join(applies)}: {kwargs['help']}")
@@ -271,9 +274,8 @@ def validation_scores(name: str, params, prepared) -> dict | None:
 
 
 def run(args):
-    config = overrides.apply(config_from_args(args.model, args), args.overrides)
+    config = configured(config_from_args(args.model, args), args, rate_hz=args.rate)
     if args.print_config:
-        print(json.dumps(overrides.tree(config), indent=1))
         return 0
     missing = [flag for flag in ("--data", "--out") if getattr(args, flag[2:]) is None]
     if missing:

@@ -17,7 +17,7 @@ import json
 import os
 
 from helijax import configs, mpc, outputs, plots, runs
-from helijax.commands.common import nonnegative_int, positive_int, prepared_for
+from helijax.commands.common import add_config_flags, configured, nonnegative_int, positive_int, prepared_for
 from helijax.errors import HelijaxError
 from helijax.fitted import compress, fitted_relu_net, load_model
 from helijax.mpc import guards
@@ -25,7 +25,8 @@ from helijax.mpc import guards
 
 def register(sub):
     p = sub.add_parser("mpc", help="fly the simulator with MPC on fitted models; write the table and figure")
-    p.add_argument("runs", nargs="+", metavar="RUN", help="run directories written by 'helijax fit' or reproduce")
+    p.add_argument("runs", nargs="*", metavar="RUN", help="run directories written by 'helijax fit' or reproduce "
+                   "(at least one, unless --print-config)")
     p.add_argument("--task", nargs="+", default=None, metavar="TASK",
                    help="tasks to fly (default: every task of the cut; full: flips rolls tictocs funnel loop)")
     p.add_argument("--config", default="paper", choices=sorted(configs.CONFIGS),
@@ -47,11 +48,12 @@ def register(sub):
     p.add_argument("--out", default=None, help="directory to write mpc.json, mpc.md and mpc.png")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier MPC directory at --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_flags(p, "the cut's MPC config (StudyConfig.mpc_full or .mpc)", "solver.iterations=20")
     p.set_defaults(run=run)
 
 
 def mpc_config(args) -> configs.MpcConfig:
-    """The config's MPC settings with the command line's overrides, checked."""
+    """The config's MPC settings with the command line's flags, then ``--set``, checked (at the study's rate)."""
     study = configs.get(args.config)
     config = study.mpc_full if args.cut == "full" else study.mpc
     if args.seeds is not None:
@@ -64,9 +66,10 @@ def mpc_config(args) -> configs.MpcConfig:
         config = dataclasses.replace(config, relu_compressed=False)
     if args.guard is not None:
         config = dataclasses.replace(config, guard=guard_of(args.guard))
+    config = configured(config, args, rate_hz=study.protocol.rate_hz)
     for name in args.task or ():
         config.task(name)
-    return config.validate()
+    return config
 
 
 GUARDS = ("sticks", "rate", "clamp", "none")
@@ -113,6 +116,10 @@ def row_names(run_dirs) -> list[str]:
 
 def run(args):
     config = mpc_config(args)
+    if args.print_config:
+        return 0
+    if not args.runs:
+        raise HelijaxError("mpc needs at least one RUN")
     if args.out:
         outputs.check_target(args.out, "mpc", overwrite=args.overwrite)
     models, ranges, cache = {}, {}, {}

@@ -1,10 +1,9 @@
 """`helijax reproduce`: the paper's whole study on the simulator (or on --data), written to a report."""
 
 import dataclasses
-import json
 
-from helijax import configs, overrides, study
-from helijax.commands.common import nonnegative_int
+from helijax import configs, study
+from helijax.commands.common import add_config_flags, configured, nonnegative_int
 from helijax.data import pipeline
 from helijax.data.dataset import load_dataset
 from helijax.errors import HelijaxError
@@ -26,12 +25,8 @@ def register(sub):
     p.add_argument("--cache", default=cache.DEFAULT_ROOT, help="where simulated data sets are cached")
     p.add_argument("--paper-only", action="store_true", help="skip the beyond-the-paper models and rollouts")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
-                   help="override one setting of the study config, e.g. --set mpc.seeds=2 --set fig6_steps=100 "
-                        "(repeatable; --print-config lists them); recorded in study.json, hashed into the "
-                        "report's name")
-    p.add_argument("--print-config", action="store_true", help="print the study config (after --set) as JSON "
-                   "and exit")
+    add_config_flags(p, "the study config (recorded in study.json, hashed into the report's name)",
+                     "mpc.seeds=2 --set fig6_steps=100")
     p.set_defaults(run=run)
 
 
@@ -47,9 +42,8 @@ def check_split(data_dir: str, num_parts: int, seed: int, sizes) -> None:
 
 
 def run(args):
-    config = overrides.apply(configs.get(args.config), args.overrides)
+    config = configured(configs.get(args.config), args)
     if args.print_config:
-        print(json.dumps(overrides.tree(config), indent=1))
         return 0
     if args.data:
         check_split(args.data, load_dataset(args.data).num_parts, args.seed, config.protocol.split)
