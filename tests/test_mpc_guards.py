@@ -88,7 +88,7 @@ def test_a_guard_without_the_models_data_is_a_named_error(prep):
         guards.guarded(_model(prep), None, MpcGuard(stick_rate=True))
     model = _model(prep)
     assert guards.guarded(model, None, MpcGuard()) == (model, None)
-    with pytest.raises(HelijaxError, match="MPC stick guard must be one of box, data"):
+    with pytest.raises(HelijaxError, match='^config: sticks = "wide": must be one of box, data$'):
         MpcGuard(sticks="wide").validate()
 
 
@@ -202,5 +202,5 @@ def test_the_mpc_command_scales_iterations_and_keeps_the_configs_rate_quantile()
     assert rate.stick_rate and rate.rate_quantile == default.guard.rate_quantile == 0.99
     largest = mpc_command.mpc_config(_mpc_args("--guard", "rate", "--rate-quantile", "1")).guard
     assert largest.rate_quantile == 1.0
-    with pytest.raises(HelijaxError, match=r"quantile must lie in \(0, 1\] \(got 1.5\)"):
+    with pytest.raises(HelijaxError, match=r"^config: guard.rate_quantile = 1.5: must be a number in \(0, 1\]$"):
         mpc_command.mpc_config(_mpc_args("--rate-quantile", "1.5"))
