@@ -169,16 +169,21 @@ DF_FORMATS = {
     "IMU": (70, "QBffffffIIfBBHH", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ,EG,EA,T,GH,AH,GHz,AHz"),
     # ArduPilot before 3.6: the first EKF's message, XKF1's fields without the core C
     "EKF1": (71, "QccCfffffffccce", "TimeUS,Roll,Pitch,Yaw,VN,VE,VD,dPD,PN,PE,PD,GX,GY,GZ,OH"),
+    "EV": (72, "QB", "TimeUS,Id"),
+    "MSG": (73, "QZ", "TimeUS,Message"),
 }
+# The same messages as older firmware logged them: ArduCopter 3.3's EV had no time, its RATE other names.
+DF_OLD_FORMATS = {"EV": (72, "B", "Id"),
+                  "RATE": (68, "Qfffffffff", "TimeUS,RllDes,Rll,RllOut,PitDes,Pit,PitOut,YawDes,Yaw,YawOut")}
 
 
 class DataFlashWriter:
     """Packs DataFlash messages: ``0xA3 0x95 <type>`` then the fields as the message's FMT says."""
 
-    def __init__(self, names=tuple(DF_FORMATS)):
+    def __init__(self, names=tuple(DF_FORMATS), formats=None):
         self.fmts = {}
         for name in names:
-            typ, fmt, cols = DF_FORMATS[name]
+            typ, fmt, cols = {**DF_FORMATS, **(formats or {})}[name]
             size = 3 + struct.calcsize(DFReader.DFFormat(typ, name, 0, fmt, cols).msg_struct)
             self.fmts[name] = DFReader.DFFormat(typ, name, size, fmt, cols)
         self.chunks = [self.message("FMT", [f.type, f.len, n.encode(), f.format.encode(), ",".join(f.columns).encode()])
@@ -195,7 +200,9 @@ class DataFlashWriter:
         n = len(next(iter(columns.values())))
         rec = np.zeros(n, dt)
         for c, ch in zip(f.columns, f.format, strict=True):
-            if c in columns:
+            if c in columns and dt[c].kind == "S":
+                rec[c] = columns[c]
+            elif c in columns:
                 x = np.asarray(columns[c], np.float64)
                 mult = DFReader.FORMAT_TO_STRUCT[ch][1]
                 rec[c] = np.round(x / mult) if mult else (np.round(x) if dt[c].kind in "iu" else x)
@@ -221,17 +228,19 @@ def pwm_of(u_T, lo, trim, hi, reversed_=False, kind="angle"):
 def write_dataflash(path, fl: Flight, *, params: dict | None = None, rcmap=(1, 2, 3, 4), every: dict | None = None,
                     attitude: str = "XKQ", heli: bool = True, extra: bytes = b"", truncate: int = 0,
                     cores=(0,), imu: bool = False, omit=(), write_params: bool = True, edit=None,
-                    ekf: str = "XKF1") -> None:
+                    ekf: str = "XKF1", events=(), firmware: str = "", old=()) -> None:
     """Write ``fl`` as a DataFlash log: FMT, PARM (RC calibration, RCMAP), then the data messages in time order.
 
     ``fl.u`` columns are roll, pitch, yaw in [-1, 1] and collective in [-1, 1]; they are written as RCIN
     PWM on the channels ``rcmap`` (roll, pitch, throttle, yaw) names. ``every[name] = k`` writes that message
     on every k-th sample only; ``omit`` leaves messages out; ``edit(name, columns)`` may change a message's
     columns before they are packed. ``truncate`` cuts that many bytes off the end; ``extra`` is appended first.
-    ``ekf`` names the position and velocity message (``EKF1``: older ArduPilot, no core field).
+    ``ekf`` names the position and velocity message (``EKF1``: older ArduPilot, no core field). ``events``:
+    ``(t [s], id)`` EV messages; ``firmware``: a MSG message naming it (``ArduCopter V3.3``); ``old``: messages
+    written in their older layout (``DF_OLD_FORMATS``: an untimed EV, RATE's Rll, Pit, Yaw).
     """
     params = dict(params or {})
-    w = DataFlashWriter()
+    w = DataFlashWriter(formats={n: DF_OLD_FORMATS[n] for n in old})
     t_us = np.round(fl.t * 1e6).astype(np.int64)
     names = ("RCMAP_ROLL", "RCMAP_PITCH", "RCMAP_THROTTLE", "RCMAP_YAW")
     par = {n: float(c) for n, c in zip(names, rcmap, strict=True)}
@@ -260,7 +269,15 @@ def write_dataflash(path, fl: Flight, *, params: dict | None = None, rcmap=(1, 2
                      "Yaw": np.mod(euler[:, 2], 360.0), "VN": v_ned[:, 0], "VE": v_ned[:, 1], "VD": v_ned[:, 2],
                      "PN": fl.r[:, 0], "PE": fl.r[:, 1], "PD": fl.r[:, 2]})
     wd = np.degrees(fl.w)
-    add("RATE", {"TimeUS": t_us, "R": wd[:, 0], "P": wd[:, 1], "Y": wd[:, 2]})
+    rate = ("Rll", "Pit", "Yaw") if "RATE" in old else ("R", "P", "Y")
+    add("RATE", {"TimeUS": t_us, **{c: wd[:, j] for j, c in enumerate(rate)}})
+    if events:
+        ev_us = np.array([round(t * 1e6) for t, _ in events], np.int64)
+        cols = {"TimeUS": ev_us, "Id": np.array([i for _, i in events])}
+        # an untimed EV still goes where its time puts it in the file (the writer sorts by the time given)
+        rows.append((ev_us, w.many("EV", cols)))
+    if firmware:
+        rows.append((t_us[:1] - 500, w.many("MSG", {"TimeUS": t_us[:1] - 500, "Message": [firmware.encode()]})))
     if imu:
         add("IMU", {"TimeUS": t_us, "I": np.zeros(len(t_us)), "GyrX": fl.w[:, 0], "GyrY": fl.w[:, 1],
                     "GyrZ": fl.w[:, 2], "AccZ": np.full(len(t_us), -9.81)})

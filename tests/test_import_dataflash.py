@@ -260,3 +260,82 @@ def test_a_position_that_never_moves_is_no_local_position(good):
     _expect(good(edit=no_gps), r".*toy_000.bin: XKF1\[C=0\] PN, PE are 0, 0 m in all \d+ messages: the EKF never had "
                                r"a horizontal position \(no GPS or other position source; the log has no GPS "
                                r"message\), so the log has no valid local position")
+
+
+# --------------------------------------------------------------------------- is there a flight? (EV events)
+
+# The toy flight: 2 s at rest from t = 100 s, then 4 s of flight (100 Hz), as ArduCopter logs its events.
+ARMED, DISARMED, LAND_COMPLETE, NOT_LANDED = 10, 11, 18, 28
+EVENTS = [(100.5, ARMED), (102.2, NOT_LANDED), (104.0, LAND_COMPLETE), (104.3, NOT_LANDED), (105.6, LAND_COMPLETE),
+          (105.8, DISARMED)]
+
+
+def test_only_the_armed_airborne_time_is_imported(good):
+    """EV NOT_LANDED to LAND_COMPLETE while armed: 102.2-104.0 and 104.3-105.6 s; nothing else is a part."""
+    parts, report = _import(good(events=EVENTS, firmware="ArduCopter V3.3"))
+    f = report.flights[0]
+    assert f.mapping["flight"] == ("armed 5.3 s (EV ARMED to DISARMED, 1 windows); airborne 3.1 s (EV NOT_LANDED to "
+                                   "LAND_COMPLETE while armed, 2 windows: 1.8, 1.3 s); only that time is imported")
+    # part times count from the first instant kept, 102.2 s: the parts start at 102.2 and 104.3 s
+    start = [float(parts.t[p][0]) + 102.2 for p in range(parts.num_parts)]
+    ends = [float(parts.t[p][int(parts.length[p]) - 1]) + 102.2 for p in range(parts.num_parts)]
+    np.testing.assert_allclose(start, [102.2, 104.3], atol=1e-6)
+    inside = [(a >= 102.2 and b <= 104.0) or (a >= 104.3 and b <= 105.6) for a, b in zip(start, ends, strict=True)]
+    assert parts.num_parts == 2 and all(inside), (start, ends)
+    assert f.segments == 2 and f.kept_s == pytest.approx(2.0, abs=1e-6)  # one 1 s part from each window
+
+
+def test_events_of_older_arducopter_have_no_time(good):
+    """ArduCopter 3.3's EV had no TimeMS: an event takes the time of the message before it in the file."""
+    parts, report = _import(good(events=EVENTS, firmware="ArduCopter V3.3", old=("EV", "RATE")))
+    assert report.flights[0].mapping["flight"].startswith("armed 5.3 s (EV ARMED to DISARMED, 1 windows); airborne "
+                                                          "3.1 s")
+    assert report.flights[0].mapping["w"].startswith("RATE.Rll, Pit, Yaw [deg/s], body")
+    assert parts.num_parts == 2
+
+
+@pytest.mark.parametrize("events, match", [
+    ([(101.0, NOT_LANDED)], r".*toy_000.bin: the vehicle was never armed \(EV never reports ARMED \(10\) in its 1 "
+                            r"events over 6.0 s of log\): the log holds no flight"),
+    ([(100.5, ARMED), (105.0, DISARMED)], r".*toy_000.bin: the vehicle never left the ground \(armed for 4.5 s, "
+                                          r"but EV never reports NOT_LANDED \(28\)\): the log holds no flight"),
+    ([(100.5, ARMED), (103.0, NOT_LANDED), (103.7, LAND_COMPLETE), (104.0, NOT_LANDED), (104.4, DISARMED)],
+     r".*toy_000.bin: the vehicle was airborne while armed \(EV NOT_LANDED to LAND_COMPLETE\) for 0.7, 0.4 s, none "
+     r"as long as the shortest part, 1 s \(--part-seconds\): the log holds no flight long enough"),
+])
+def test_a_log_without_a_flight_says_why_in_its_events(good, events, match):
+    _expect(good(events=events, firmware="ArduCopter V3.3"), match)
+
+
+def test_a_log_armed_from_its_start_and_a_plane_without_landing_events(good):
+    """A first DISARMED means armed from the start; a Plane logs no NOT_LANDED: its armed time is kept."""
+    _, report = _import(good(events=[(104.5, DISARMED)], firmware="ArduPlane V3.8"))
+    assert report.flights[0].mapping["flight"] == ("armed 4.5 s (EV ARMED to DISARMED, 1 windows); no NOT_LANDED or "
+                                                   "LAND_COMPLETE events: the armed time is kept")
+
+
+def test_a_fragment_is_too_short_before_any_check(toy_parts, pwm_u, tmp_path):
+    fl = flight(toy_parts, pwm_u, 0)
+    short = dataclasses.replace(fl, **{k: getattr(fl, k)[200:280] for k in ("t", "r", "q", "v", "w", "u")})
+    write_dataflash(tmp_path / "toy_000.bin", short)
+    _expect(tmp_path / "toy_000.bin", r".*toy_000.bin: the state data span only 0.79 s \(r XKF1\[C=0\] 102.00-102.79 "
+                                      r"s, q XKQ\[C=0\] 102.00-102.79 s, v XKF1\[C=0\] 102.00-102.79 s, w RATE "
+                                      r"102.00-102.79 s\), less than the shortest part, 1 s \(--part-seconds\): the "
+                                      r"log holds no flight long enough")
+
+
+def _drifting(name, cols):
+    """The EKF's velocity 0.8 m/s north of its position's rate: a drift, not a unit or frame."""
+    if name == "XKF1":
+        cols["VN"] = np.asarray(cols["VN"], np.float64) + 0.8
+    return cols
+
+
+def test_an_ekf_that_was_only_a_passenger_is_named(good):
+    msg = r"fit neither in world .* \(ṙ − v has medians -0.8, 0, 0 m/s along N, E, D\): check the frames .*"
+    _expect(good(edit=_drifting), rf".*toy_000.bin: \[position\]/\[velocity\] ṙ against v {msg}; if the log really "
+                                  r"disagrees with itself, pass --accept-inconsistent")
+    _expect(good(edit=_drifting, params={"AHRS_EKF_USE": 0.0}),
+            rf".*toy_000.bin: .*{msg}; PARM AHRS_EKF_USE is 0: the vehicle flew on DCM and its inertial navigation, "
+            r"and XKF1, whose position and velocity these are, ran only as a passenger; if the log really disagrees "
+            r"with itself, pass --accept-inconsistent")

@@ -217,10 +217,17 @@ def check(kin: Kinematics, velocity_frame: str, rate_frame: str, units: Units, a
         else:
             problems.append(Problem(name, f"[{sides[0]}]/[{sides[1]}] {what} fit neither in {frame} "
                                     f"(residual {res:.3g}) nor in {other} axes ({res_other:.3g}), at any one "
-                                    f"scale: check the frames (NED/ENU/body), the units"
-                                    + (" and the quaternion order" if kind == "w" else "")
+                                    f"scale{_offset(a, b) if kind == 'v' else ''}: check the frames "
+                                    "(NED/ENU/body), the units" + (" and the quaternion order" if kind == "w" else "")
                                     + f" of [{sides[0]}] and [{sides[1]}]"))
     return problems
+
+
+def _offset(v_TK, r_dot_TK) -> str:
+    """The median of ṙ − v along each world axis: a steady offset is a position drifting against its velocity
+    (an estimator's position pulled by GPS while its velocity is not), which no unit or frame explains."""
+    m = np.median(r_dot_TK - v_TK, axis=0)
+    return f" (ṙ − v has medians {', '.join(f'{x:.2g}' for x in m)} m/s along N, E, D)"
 
 
 def clock_problem(t_n, state_rate_hz: float, span_limits_hz: tuple[float, float], name: str,

@@ -30,7 +30,7 @@ from pymavlink import DFReader
 
 from helijax import rotations
 from helijax.configs import PROTOCOL
-from helijax.data import streams, trajectory
+from helijax.data import flight_windows, streams, trajectory
 from helijax.data.streams import LogConfig, LogFlight, LogFormatError, Stream
 
 HEAD = bytes([0xA3, 0x95])  # every DataFlash message starts with these two bytes, then its type
@@ -337,6 +337,88 @@ def rc_controls(log: DataFlashLog, params: dict) -> tuple[Stream, tuple[str, ...
 # --------------------------------------------------------------------------- one flight
 
 
+# ArduPilot's EV ids (AP_Logger's LogEvent; ArduCopter's defines.h before 3.5), the same in every version
+EV_ARMED, EV_DISARMED, EV_LAND_COMPLETE, EV_NOT_LANDED = 10, 11, 18, 28
+
+
+def _timed_before(log: DataFlashLog, name: str) -> np.ndarray:
+    """``[n]`` times of untimed messages ``name``: the time of the last message before each of the log's most
+    frequent timed type (ArduCopter's EV had no TimeMS before 3.4; messages are written in time order)."""
+    timed = [n for n in log.offsets if log.has(n) and {"TimeUS", "TimeMS"} & set(log.formats[n].columns)]
+    if not timed:
+        raise LogFormatError(f"{log.path}: no timed message to date the {name} messages by")
+    ref = max(timed, key=lambda n: log.offsets[n].size)
+    tcol, scale = _time_field(log, ref)
+    t_ref = decode(log, ref, [tcol])[tcol] * scale
+    i = np.searchsorted(log.offsets[ref], log.offsets[name]) - 1
+    return t_ref[np.clip(i, 0, None)]
+
+
+def events(log: DataFlashLog) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(t [n] s, id [n])`` of the log's EV messages, or None without them."""
+    if not log.has("EV"):
+        return None
+    cols = log.formats["EV"].columns
+    if {"TimeUS", "TimeMS"} & set(cols):
+        tcol, scale = _time_field(log, "EV")
+        got = decode(log, "EV", [tcol, "Id"])
+        return got[tcol] * scale, got["Id"].astype(np.int64)
+    return _timed_before(log, "EV"), decode(log, "EV", ["Id"])["Id"].astype(np.int64)
+
+
+def _copter(log: DataFlashLog) -> bool:
+    """The firmware is ArduCopter (its MSG names it): its land detector logs NOT_LANDED on take-off."""
+    if not log.has("MSG"):
+        return False
+    return any(b"Copter" in m for m in decode(log, "MSG", ["Message"])["Message"])
+
+
+@dataclasses.dataclass(frozen=True)
+class Airborne:
+    """The windows a flight is imported from ([k, 2] s) and how the log gave them (a report line)."""
+
+    windows: np.ndarray
+    note: str
+
+
+def airborne(log: DataFlashLog, span: tuple[float, float], part_s: float, min_part_s: float) -> Airborne | None:
+    """Armed and airborne time from the EV events (None: the log has none); a log without a flight is an error.
+
+    Armed: ARMED (10) to DISARMED (11); airborne: NOT_LANDED (28) to LAND_COMPLETE (18). A log whose first arming
+    event is DISARMED was armed from its start. A copter that never logs NOT_LANDED never left the ground;
+    other vehicles (Plane, Rover) log no landing events, and only their armed time is kept.
+    """
+    ev = events(log)
+    if ev is None:
+        return None
+    t, ids = ev
+    arm = np.isin(ids, (EV_ARMED, EV_DISARMED))
+    start_on = bool(arm.any() and ids[arm][0] == EV_DISARMED)
+    armed = flight_windows.windows(t, ids == EV_ARMED, ids == EV_DISARMED, span[1], start_on, span[0])
+    if not len(armed):
+        raise LogFormatError(f"{log.path}: the vehicle was never armed (EV never reports ARMED ({EV_ARMED}) in its "
+                             f"{t.size} events over {span[1] - span[0]:.1f} s of log): the log holds no flight")
+    arm_note = f"armed {flight_windows.total(armed):.1f} s (EV ARMED to DISARMED, {len(armed)} windows)"
+    land = np.isin(ids, (EV_NOT_LANDED, EV_LAND_COMPLETE))
+    if not land.any() and not _copter(log):
+        return Airborne(armed, f"{arm_note}; no NOT_LANDED or LAND_COMPLETE events: the armed time is kept")
+    if not np.any(ids == EV_NOT_LANDED):
+        raise LogFormatError(f"{log.path}: the vehicle never left the ground (armed for "
+                             f"{flight_windows.total(armed):.1f} s, but EV never reports NOT_LANDED "
+                             f"({EV_NOT_LANDED})): the log holds no flight")
+    air = flight_windows.intersect(armed, flight_windows.windows(t, ids == EV_NOT_LANDED, ids == EV_LAND_COMPLETE,
+                                                                 span[1]))
+    longest = float(np.max(air[:, 1] - air[:, 0])) if len(air) else 0.0
+    if longest < min(part_s, min_part_s):
+        raise LogFormatError(f"{log.path}: the vehicle was airborne while armed (EV NOT_LANDED to LAND_COMPLETE) for "
+                             f"{flight_windows.describe(air) if len(air) else '0 s'}, none as long as the shortest "
+                             f"part, {streams.shortest_part(part_s, min_part_s)}: the log holds no flight long "
+                             "enough")
+    return Airborne(air, f"{arm_note}; airborne {flight_windows.total(air):.1f} s (EV NOT_LANDED to LAND_COMPLETE "
+                         f"while armed, {len(air)} windows: {flight_windows.describe(air)}); only that time is "
+                         "imported")
+
+
 # EKF3, EKF2, and the first EKF of ArduPilot before 3.6 (EKF1, the same fields without a core C)
 EKF_MESSAGES = ("XKF1", "NKF1", "EKF1")
 
@@ -349,12 +431,13 @@ def _ekf(log: DataFlashLog) -> str:
                          "their message before ArduPilot 3.6; is EKF logging on in LOG_BITMASK?)")
 
 
-def _check_position(log: DataFlashLog, label: str, got: dict) -> None:
+def _check_position(log: DataFlashLog, label: str, got: dict, during: str = "") -> None:
     """A horizontal position that never moves is no local position: the EKF had no GPS (constant-position mode)."""
     pn, pe = got["PN"], got["PE"]
     if pn.size and np.ptp(pn) == 0 and np.ptp(pe) == 0:
         gps = "" if log.has("GPS") else "; the log has no GPS message"
-        raise LogFormatError(f"{log.path}: {label} PN, PE are {pn[0]:g}, {pe[0]:g} m in all {pn.size} messages: the "
+        raise LogFormatError(f"{log.path}: {label} PN, PE are {pn[0]:g}, {pe[0]:g} m in all {pn.size} messages"
+                             f"{during}: the "
                              f"EKF never had a horizontal position (no GPS or other position source{gps}), so the "
                              "log has no valid local position")
 
@@ -380,12 +463,25 @@ def _rates(log: DataFlashLog, opts: DataFlashOptions) -> tuple[Stream, str]:
         raise LogFormatError(f"{log.path}: no RATE or IMU message (the body rates)")
     source = opts.rates if opts.rates != "auto" else ("RATE" if log.has("RATE") else "IMU")
     if source == "RATE":
-        t, got, where, label = messages(log, "RATE", ["R", "P", "Y"], why="the body rates")
-        w = np.radians(np.stack([got["R"], got["P"], got["Y"]], axis=1))
-        return Stream(label, t, w, where), "RATE.R, P, Y [deg/s], body (the rate controller's achieved rates)"
+        # ArduCopter 3.3 before mid-2015 named the achieved rates Rll, Pit, Yaw (RllDes, PitDes ... beside them)
+        cols = ["R", "P", "Y"] if not log.has("RATE") or "R" in log.formats["RATE"].columns else ["Rll", "Pit", "Yaw"]
+        t, got, where, label = messages(log, "RATE", cols, why="the body rates")
+        w = np.radians(np.stack([got[c] for c in cols], axis=1))
+        return Stream(label, t, w, where), (f"RATE.{', '.join(cols)} [deg/s], body (the rate controller's achieved "
+                                            "rates)")
     t, got, where, label = messages(log, "IMU", ["GyrX", "GyrY", "GyrZ"], ("I", opts.imu), "the gyro")
     w = np.stack([got["GyrX"], got["GyrY"], got["GyrZ"]], axis=1)
     return Stream(label, t, w, where), f"{label}.GyrX, GyrY, GyrZ [rad/s], body (gyro, EKF bias not removed)"
+
+
+def passenger_note(params: dict, ekf: str) -> str:
+    """Why an EKF's position and velocity may disagree: with ``AHRS_EKF_USE`` (``AHRS_EKF_TYPE`` from 3.4) 0 the
+    vehicle flew on DCM and its inertial navigation; the EKF ran beside them, unchecked (empty when it flew on it)."""
+    for name in ("AHRS_EKF_USE", "AHRS_EKF_TYPE"):
+        if params.get(name) == 0:
+            return (f"PARM {name} is 0: the vehicle flew on DCM and its inertial navigation, and {ekf}, whose "
+                    "position and velocity these are, ran only as a passenger")
+    return ""
 
 
 def _primary_warning(log: DataFlashLog, core: int) -> list[str]:
@@ -402,14 +498,20 @@ def _primary_warning(log: DataFlashLog, core: int) -> list[str]:
 
 
 def read_dataflash_flight(path, options: DataFlashOptions = DEFAULT_OPTIONS,
-                          config: LogConfig = streams.DEFAULT_CONFIG, skip: bool = False) -> LogFlight:
-    """One DataFlash log -> a :class:`LogFlight` (r, v NED from the EKF; q; body rates; RC sticks)."""
+                          config: LogConfig = streams.DEFAULT_CONFIG, skip: bool = False,
+                          part_s: float = PROTOCOL.part_s, min_part_s: float = trajectory.MIN_PART_S) -> LogFlight:
+    """One DataFlash log -> a :class:`LogFlight` (r, v NED from the EKF; q; body rates; RC sticks; airborne time)."""
     path = os.fspath(path)
     log = open_log(path, skip)
     params, warnings = parameters(log)
     ekf = _ekf(log)
     t, got, where, label = messages(log, ekf, ["PN", "PE", "PD", "VN", "VE", "VD"], ("C", options.ekf_core))
-    _check_position(log, label, got)
+    flight = airborne(log, (float(t[0]), float(t[-1])), part_s, min_part_s)
+    if flight is not None:  # the position is judged where the vehicle flew
+        keep = flight_windows.inside(t, flight.windows)
+        _check_position(log, label, {k: got[k][keep] for k in ("PN", "PE")}, " of the flight")
+    else:
+        _check_position(log, label, got)
     r = Stream(label, t, np.stack([got["PN"], got["PE"], got["PD"]], axis=1), where)
     v = Stream(label, t, np.stack([got["VN"], got["VE"], got["VD"]], axis=1), where)
     q, q_note = _attitude(log, options, ekf)
@@ -421,10 +523,12 @@ def read_dataflash_flight(path, options: DataFlashOptions = DEFAULT_OPTIONS,
     if not params:
         warnings.append("the log has no PARM messages: RCMAP and RC calibration are ArduPilot's defaults")
     mapping = {"r": f"{label}.PN, PE, PD [m], NED from the EKF origin", "q": q_note,
-               "v": f"{label}.VN, VE, VD [m/s], NED", "w": w_note, **mapping}
+               "v": f"{label}.VN, VE, VD [m/s], NED", "w": w_note, **mapping,
+               "flight": flight.note if flight else "not checked (no EV messages): the whole log is imported"}
     return LogFlight(file=path, name=streams.flight_name(path), maneuver=streams.maneuver_of(path, config), r=r, q=q,
                      v=v, w=w, u=u, control_names=names, velocity_frame="world", rate_frame="body", mapping=mapping,
-                     warnings=tuple(warnings + _primary_warning(log, options.ekf_core)), skipped=log.skipped)
+                     warnings=tuple(warnings + _primary_warning(log, options.ekf_core)), skipped=log.skipped,
+                     windows=flight.windows if flight else None, inconsistent_note=passenger_note(params, ekf))
 
 
 def import_dataflash(src, *, options: DataFlashOptions = DEFAULT_OPTIONS, rate_hz: float = PROTOCOL.rate_hz,
@@ -435,8 +539,8 @@ def import_dataflash(src, *, options: DataFlashOptions = DEFAULT_OPTIONS, rate_h
     streams.check_settings(rate_hz, part_s, min_part_s, config)
     options.check()
     paths = streams.find_logs(src, (".bin",), "DataFlash logs")
-    return streams.import_logs(paths, lambda p: read_dataflash_flight(p, options, config, skip), src=os.fspath(src),
-                               generator="helijax.data.dataflash", rate_hz=rate_hz, part_s=part_s,
-                               min_part_s=min_part_s, config=config, skip=skip,
+    read = lambda p: read_dataflash_flight(p, options, config, skip, part_s, min_part_s)  # noqa: E731
+    return streams.import_logs(paths, read, src=os.fspath(src), generator="helijax.data.dataflash", rate_hz=rate_hz,
+                               part_s=part_s, min_part_s=min_part_s, config=config, skip=skip,
                                meta={"format": "dataflash", "options": dataclasses.asdict(options)},
                                progress=progress)

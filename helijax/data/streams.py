@@ -40,7 +40,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from helijax import outputs
-from helijax.data import consistency, pipeline, trajectory
+from helijax.data import consistency, flight_windows, pipeline, trajectory
 from helijax.data.dataset import Parts, save_dataset
 from helijax.data.trajectory import MAX_ABS_VALUE, FlightReport, ImportReport, RowNames, TrajectoryConfig
 from helijax.errors import HelijaxError, not_a_file
@@ -264,6 +264,37 @@ class LogFlight:
     # consistency check.
     units: Mapping = dataclasses.field(default_factory=dict)
     alternatives: Mapping = dataclasses.field(default_factory=dict)
+    # [k, 2] s: the windows the vehicle flew in (armed and airborne, from the log's events); the state clock has no
+    # instant outside them. None: the log does not say, and all of it is used.
+    windows: np.ndarray | None = None
+    # What the log itself says about why its quantities may disagree (ArduPilot: the EKF was only a passenger);
+    # it is part of the refusal when the consistency check fails.
+    inconsistent_note: str = ""
+
+
+def _with_note(message: str, note: str) -> str:
+    """A consistency refusal with the front end's note put before its advice (``; if the log really ...``)."""
+    if not note:
+        return message
+    head, sep, advice = message.partition("; if the log really disagrees")
+    return f"{head}; {note}{sep}{advice}"
+
+
+def shortest_part(part_s: float, min_part_s: float) -> str:
+    """The shortest part an import writes, named by its flag (``3 s (--min-part-seconds)``)."""
+    if min_part_s < part_s:
+        return f"{min_part_s:g} s ({FLAGS['min_part_s']})"
+    return f"{part_s:g} s ({FLAGS['part_s']})"
+
+
+def _check_span(t_N, part_s: float, min_part_s: float, fl: "LogFlight") -> None:
+    """State data spanning less than the shortest part hold no flight: say so before any check (a fragment)."""
+    span = float(t_N[-1] - t_N[0]) if t_N.shape[0] else 0.0
+    if span < min(part_s, min_part_s):
+        spans = ", ".join(f"{k} {getattr(fl, k).name} {getattr(fl, k).t[0]:.2f}-{getattr(fl, k).t[-1]:.2f} s"
+                          for k in "rqvw")
+        raise LogFormatError(f"{fl.file}: the state data span only {span:.2f} s ({spans}), less than the shortest "
+                             f"part, {shortest_part(part_s, min_part_s)}: the log holds no flight long enough")
 
 
 def flight_config(config: LogConfig, control_t_M=None) -> LogConfig:
@@ -315,6 +346,12 @@ def flight_parts(fl: LogFlight, *, rate_hz: float, part_s: float, min_part_s: fl
         if clock:
             raise LogFormatError(f"{fl.file}: {clock}")
     t_N = state_clock([streams[k] for k in "rqvw"], 1.0 / cfg.state_rate_hz, gap, fl.file)
+    if fl.windows is not None:
+        t_N = t_N[flight_windows.inside(t_N, fl.windows)]
+        if t_N.shape[0] < 2:
+            raise LogFormatError(f"{fl.file}: the state streams hold no data inside the flight's windows "
+                                 f"({fl.mapping.get('flight', '')})")
+    _check_span(t_N, part_s, min_part_s, fl)
     arrays, valid_N = {}, np.ones(t_N.shape[0], bool)
     for k in "rqvw":
         arrays[k], ok = resample(streams[k], t_N, quaternion=(k == "q"))
@@ -328,6 +365,8 @@ def flight_parts(fl: LogFlight, *, rate_hz: float, part_s: float, min_part_s: fl
             source=fl.name, maneuver=fl.maneuver, where=where, trim_uncovered=True, names=FLAGS, origin=fl.file,
             units=fl.units, alternatives=_on_clock(fl.alternatives, t_N),
             stream_steps={k: median_step(streams[k].t) for k in "rqvw"})
+    except trajectory.InconsistentLogError as e:
+        raise LogFormatError(_with_note(str(e), fl.inconsistent_note)) from None
     except trajectory.TrajectoryError as e:
         raise LogFormatError(str(e)) from None
     rep.skipped = skipped
