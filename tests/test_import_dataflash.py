@@ -318,10 +318,10 @@ def test_a_fragment_is_too_short_before_any_check(toy_parts, pwm_u, tmp_path):
     fl = flight(toy_parts, pwm_u, 0)
     short = dataclasses.replace(fl, **{k: getattr(fl, k)[200:280] for k in ("t", "r", "q", "v", "w", "u")})
     write_dataflash(tmp_path / "toy_000.bin", short)
-    _expect(tmp_path / "toy_000.bin", r".*toy_000.bin: the state data span only 0.79 s \(r XKF1\[C=0\] 102.00-102.79 "
+    _expect(tmp_path / "toy_000.bin", r".*toy_000.bin: the state data cover only 0.80 s \(r XKF1\[C=0\] 102.00-102.79 "
                                       r"s, q XKQ\[C=0\] 102.00-102.79 s, v XKF1\[C=0\] 102.00-102.79 s, w RATE "
-                                      r"102.00-102.79 s\), less than the shortest part, 1 s \(--part-seconds\): the "
-                                      r"log holds no flight long enough")
+                                      r"102.00-102.79 s\), less than the shortest part, 1 s \(--part-seconds\): "
+                                      r"the log holds no flight long enough")
 
 
 def _drifting(name, cols):

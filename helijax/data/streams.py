@@ -287,14 +287,15 @@ def shortest_part(part_s: float, min_part_s: float) -> str:
     return f"{part_s:g} s ({FLAGS['part_s']})"
 
 
-def _check_span(t_N, part_s: float, min_part_s: float, fl: "LogFlight") -> None:
-    """State data spanning less than the shortest part hold no flight: say so before any check (a fragment)."""
-    span = float(t_N[-1] - t_N[0]) if t_N.shape[0] else 0.0
-    if span < min(part_s, min_part_s):
+def _check_span(t_N, dt: float, part_s: float, min_part_s: float, fl: "LogFlight") -> None:
+    """State data covering less than the shortest part hold no flight: say so before any check (a fragment)."""
+    covered = t_N.shape[0] * dt  # the state clock's instants, gaps and time outside the windows left out
+    if covered < min(part_s, min_part_s):
         spans = ", ".join(f"{k} {getattr(fl, k).name} {getattr(fl, k).t[0]:.2f}-{getattr(fl, k).t[-1]:.2f} s"
                           for k in "rqvw")
-        raise LogFormatError(f"{fl.file}: the state data span only {span:.2f} s ({spans}), less than the shortest "
-                             f"part, {shortest_part(part_s, min_part_s)}: the log holds no flight long enough")
+        raise LogFormatError(f"{fl.file}: the state data cover only {covered:.2f} s ({spans}), less than the "
+                             f"shortest part, {shortest_part(part_s, min_part_s)}: the log holds no flight long "
+                             "enough")
 
 
 def flight_config(config: LogConfig, control_t_M=None) -> LogConfig:
@@ -351,7 +352,7 @@ def flight_parts(fl: LogFlight, *, rate_hz: float, part_s: float, min_part_s: fl
         if t_N.shape[0] < 2:
             raise LogFormatError(f"{fl.file}: the state streams hold no data inside the flight's windows "
                                  f"({fl.mapping.get('flight', '')})")
-    _check_span(t_N, part_s, min_part_s, fl)
+    _check_span(t_N, 1.0 / cfg.state_rate_hz, part_s, min_part_s, fl)
     arrays, valid_N = {}, np.ones(t_N.shape[0], bool)
     for k in "rqvw":
         arrays[k], ok = resample(streams[k], t_N, quaternion=(k == "q"))
