@@ -339,3 +339,19 @@ def test_an_ekf_that_was_only_a_passenger_is_named(good):
             rf".*toy_000.bin: .*{msg}; PARM AHRS_EKF_USE is 0: the vehicle flew on DCM and its inertial navigation, "
             r"and XKF1, whose position and velocity these are, ran only as a passenger; if the log really disagrees "
             r"with itself, pass --accept-inconsistent")
+
+
+def test_an_ekf_at_its_state_limit_diverged(good):
+    """A passenger EKF1 of ArduCopter 3.3 falls at ArduPilot's limit of 500 m/s while PD follows: self-consistent,
+    so only the limit shows it."""
+    def diverging(name, cols):
+        if name == "XKF1":
+            cols["VD"] = np.asarray(cols["VD"], np.float64)
+            cols["VD"][450:] = 500.0
+        return cols
+
+    _expect(good(edit=diverging, params={"AHRS_EKF_USE": 0.0}),
+            r".*toy_000.bin: XKF1\[C=0\] diverged: VD reaches 500 m/s at t = 104.50 s \(25 % of its messages of the "
+            r"flight at ArduPilot's EKF limit of 500 m/s\); PARM AHRS_EKF_USE is 0: the vehicle flew on DCM and its "
+            r"inertial navigation, and XKF1, whose position and velocity these are, ran only as a passenger, so the "
+            r"log has no valid local position")

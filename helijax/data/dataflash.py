@@ -442,6 +442,29 @@ def _check_position(log: DataFlashLog, label: str, got: dict, during: str = "") 
                              "log has no valid local position")
 
 
+# ArduPilot's EKFs hold their states within these (ConstrainStates in AP_NavEKF*_core.cpp): an EKF at a limit diverged
+EKF_LIMITS = {"V": 500.0, "P": 1.0e6}  # m/s for VN, VE, VD; m for PN, PE, PD
+
+
+def _check_diverged(log: DataFlashLog, label: str, t, got: dict, note: str) -> None:
+    """An EKF whose velocity or position reaches ArduPilot's state limits had diverged: its estimate is no flight's.
+
+    Such an EKF is still self-consistent (PD integrates VD on its way to 500 m/s), so only this check sees it.
+    """
+    for kind, limit in EKF_LIMITS.items():
+        cols = [f"{kind}{a}" for a in "NED"]
+        x = np.stack([got[c] for c in cols], axis=1)
+        at = np.abs(x) >= limit * (1 - 1e-3)  # float32 and one prediction step off the limit
+        if at.any():
+            i, j = np.argwhere(at)[0]
+            unit = "m/s" if kind == "V" else "m"
+            share = 100.0 * float(np.mean(at.any(axis=1)))
+            raise LogFormatError(f"{log.path}: {label} diverged: {cols[j]} reaches {x[i, j]:.6g} {unit} at t = "
+                                 f"{t[i]:.2f} s ({share:.0f} % of its messages of the flight at ArduPilot's EKF limit "
+                                 f"of {limit:g} {unit}){'; ' + note if note else ''}, so the log has no valid local "
+                                 "position")
+
+
 def _attitude(log: DataFlashLog, opts: DataFlashOptions, ekf: str) -> tuple[Stream, str]:
     source = opts.attitude
     if source == "auto":
@@ -507,11 +530,11 @@ def read_dataflash_flight(path, options: DataFlashOptions = DEFAULT_OPTIONS,
     ekf = _ekf(log)
     t, got, where, label = messages(log, ekf, ["PN", "PE", "PD", "VN", "VE", "VD"], ("C", options.ekf_core))
     flight = airborne(log, (float(t[0]), float(t[-1])), part_s, min_part_s)
-    if flight is not None:  # the position is judged where the vehicle flew
-        keep = flight_windows.inside(t, flight.windows)
-        _check_position(log, label, {k: got[k][keep] for k in ("PN", "PE")}, " of the flight")
-    else:
-        _check_position(log, label, got)
+    # the position is judged where the vehicle flew
+    keep = flight_windows.inside(t, flight.windows) if flight is not None else np.ones(t.size, bool)
+    flown = {k: x[keep] for k, x in got.items()}
+    _check_position(log, label, flown, " of the flight" if flight is not None else "")
+    _check_diverged(log, label, t[keep], flown, passenger_note(params, ekf))
     r = Stream(label, t, np.stack([got["PN"], got["PE"], got["PD"]], axis=1), where)
     v = Stream(label, t, np.stack([got["VN"], got["VE"], got["VD"]], axis=1), where)
     q, q_note = _attitude(log, options, ekf)
