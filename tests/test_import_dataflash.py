@@ -183,7 +183,8 @@ def _time_back(name, cols):
 
 
 def test_bad_values_name_the_message(good):
-    _expect(good(edit=_nan_vn), r".*toy_000.bin: XKF1 message 321 \(byte \d+\): NaN/inf in the values \[nan, .*\]")
+    _expect(good(edit=_nan_vn), r".*toy_000.bin: XKF1 message 321 \(byte \d+\): NaN/inf in the values \[nan, .*\] "
+                                  r"\(pass --skip-bad-rows to leave it out; it is then listed in the report\)")
     _expect(good(edit=_time_back), r".*toy_000.bin: RATE message 399 \(byte \d+\): duplicate timestamp 103.980000 s .*")
     parts, report = _import(good(edit=_time_back), skip=True)
     assert len(report.skipped) == 1 and report.skipped[0][1].startswith("RATE message 399 (byte ")

@@ -178,7 +178,8 @@ def test_a_nan_setpoint_names_its_topic_and_can_be_skipped(toy_parts, tmp_path):
     data["vehicle_thrust_setpoint"]["xyz"] = data["vehicle_thrust_setpoint"]["xyz"].copy()
     data["vehicle_thrust_setpoint"]["xyz"][250, 0] = np.nan  # the motors of the x axis stopped
     write_ulog(tmp_path / "toy_001.ulg", data)
-    _expect(tmp_path, r".*toy_001.ulg: vehicle_thrust_setpoint sample 250: NaN/inf in the values \[nan, .*\]",
+    _expect(tmp_path, r".*toy_001.ulg: vehicle_thrust_setpoint sample 250: NaN/inf in the values \[nan, .*\] \(pass "
+            r"--skip-bad-rows .*\)",
             controls="setpoint")
     parts, report = _import(tmp_path, controls="setpoint", skip=True)
     assert [s[1] for s in report.skipped] == ["vehicle_thrust_setpoint sample 250"] and parts.num_parts == 3

@@ -137,7 +137,7 @@ def _integrity(path: str, size: int, formats: dict, offsets: dict, skip: bool) -
         bad.append([path, f"byte {end[-1]}", f"{size - end[-1]} bytes after the last message are not a DataFlash "
                     "message"])
     if bad and not skip:
-        hint = " (pass --skip-bad-rows to leave it out; it is then listed in the report)"
+        hint = f" (pass {streams.SKIP_HINT})"
         raise LogFormatError(f"{bad[0][0]}: {bad[0][1]}: {bad[0][2]}{hint}")
     whole = {n: o[o + formats[n].len <= size] for n, o in offsets.items()}
     return whole, bad

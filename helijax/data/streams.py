@@ -52,6 +52,10 @@ FLAGS = {"rate_hz": "--rate", "part_s": "--part-seconds", "min_part_s": "--min-p
          "accept_inconsistent": "--accept-inconsistent"}
 
 
+# The flag that leaves bad samples out, as an error about one names it (the same words as a bad byte's).
+SKIP_HINT = "--skip-bad-rows to leave it out; it is then listed in the report"
+
+
 class LogFormatError(HelijaxError, ValueError):
     """A log that breaks its format or the pipeline's rules; the message names the file and the line or message."""
 
@@ -162,7 +166,7 @@ def checked(s: Stream, *, quaternion: bool = False, tol: float = 0.01, skip: boo
     found = _problems(s, quaternion, tol)
     if found and not skip:
         i, problem = found[0]
-        raise LogFormatError(f"{s.where(i)}: {problem}")
+        raise LogFormatError(f"{s.where(i)}: {problem} (pass {SKIP_HINT})")
     keep = np.ones(s.n, bool)
     keep[[i for i, _ in found]] = False
     skipped = [[file, s.where(i).removeprefix(f"{file}:").strip(), p] for i, p in found]
