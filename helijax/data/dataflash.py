@@ -13,7 +13,10 @@ what (``data_specs/logs.md`` cites ArduPilot's definitions):
 * sticks: ``RCIN`` C1..C14 [PWM µs], the channels of ``RCMAP_ROLL``,
   ``RCMAP_PITCH``, ``RCMAP_YAW`` and ``RCMAP_THROTTLE`` (the collective of a
   TradHeli), normalised to [-1, 1] with the log's ``PARM`` values
-  ``RCn_MIN``, ``RCn_TRIM``, ``RCn_MAX``, ``RCn_REVERSED`` as ArduPilot does.
+  ``RCn_MIN``, ``RCn_TRIM``, ``RCn_MAX``, ``RCn_REVERSED`` as ArduPilot does;
+* the flight: ``EV`` events ARMED/DISARMED and NOT_LANDED/LAND_COMPLETE; only armed, airborne time is
+  imported, and a log without a flight (never armed, never off the ground, an EKF without a position or
+  diverged to its state limits) is one line saying which.
 
 Every message's own ``TimeUS`` is its time. The file must be whole: a
 truncated last message or bytes that are not a message are an error naming the
