@@ -5,6 +5,7 @@ variant; each test edits only the column map, so the CSV is exactly a good log's
 refusal below is the map's mislabel, named with its cause and the residual the fix would give.
 """
 
+import dataclasses
 import json
 import os
 import re
@@ -222,3 +223,20 @@ def test_an_unknown_factor_that_halves_the_residual_is_a_unit_error():
     lim = consistency.Limits(0.5, 0.08, 0.05, {"v": "--vf", "w": "--wf"})
     found = consistency.check(kin, "world", "body", {}, {}, lim, None, {})
     assert len(found) == 1 and "[attitude]/[rates] disagree by a factor 0.7: a unit error" in found[0].message, found
+
+
+def test_an_estimate_at_rest_most_of_the_time_is_no_unit_or_frame_error():
+    """ArduCopter 3.3's passenger EKF1 sits still for most of a flight (erlerobot/logs pxf/copter/7-9-2014/12.BIN):
+    ṙ = v = 0 on most rows makes the residual 0, and a fit of the few moving rows at a factor 1.23 cut "0 to 0"."""
+    rng = np.random.default_rng(3)
+    v = np.zeros((2000, 3))
+    v[:600] = rng.normal(size=(600, 3))
+    kin = consistency.Kinematics(r_dot=1.23 * v, v_world={"world": v, "body": v[:, ::-1]}, w_q=v,
+                                 w_body={"body": v, "world": v})
+    lim = consistency.Limits(0.2, 0.08, 0.05, {"v": "--vf", "w": "--wf"})
+    evidence = {}
+    assert consistency.check(kin, "world", "body", {}, {}, lim, None, evidence) == []
+    assert evidence["v_residual"] == 0.0 and evidence["v_scale"] == pytest.approx(1.23), evidence
+    # nor a known ratio (7-9-2014/16.BIN fits best at 0.468, near mph vs m/s, 0.447)
+    kin = dataclasses.replace(kin, r_dot=0.468 * v)
+    assert consistency.check(kin, "world", "body", {}, {}, lim, None, evidence) == []

@@ -136,7 +136,8 @@ def _off_scale(k: float, res: float, scaled: float, sides, units: Units, lim: Li
     Evidence is a factor near a known unit ratio (or one that turns a labelled unit into another of its
     family), or a large cut in the residual (to ``UNIT_CUT`` of it or less); any other factor is noise.
     """
-    if not (k > 0 and abs(math.log(k)) > math.log1p(lim.scale_tol) and scaled <= lim.max_residual):
+    # a residual of 0: half the rows or more agree exactly (an estimate at rest), and the factor is the others' alone
+    if res == 0 or not (k > 0 and abs(math.log(k)) > math.log1p(lim.scale_tol) and scaled <= lim.max_residual):
         return False
     return bool(_known_factor(k, lim.scale_tol) or _labelled_ratio(k, sides, units, lim.scale_tol)
                 or scaled <= UNIT_CUT * res)
