@@ -356,3 +356,18 @@ def test_an_ekf_at_its_state_limit_diverged(good):
             r"flight at ArduPilot's EKF limit of 500 m/s\); PARM AHRS_EKF_USE is 0: the vehicle flew on DCM and its "
             r"inertial navigation, and XKF1, whose position and velocity these are, ran only as a passenger, so the "
             r"log has no valid local position")
+
+
+def test_an_ekf_that_stops_updating_has_no_position(good):
+    """PN..VD held from 2.4 s on, after the toy's 2 s at rest (exactly still too): 93 % of the messages repeat the one
+    before; the EKF was not running (erlerobot's 7-9-2014/16.BIN: 86 % of its flight)."""
+    def frozen(name, cols):
+        if name == "XKF1":
+            cols = {k: np.asarray(v, np.float64).copy() for k, v in cols.items()}
+            for c in ("PN", "PE", "PD", "VN", "VE", "VD"):
+                cols[c][240:] = cols[c][240]
+        return cols
+
+    _expect(good(edit=frozen), r".*toy_000.bin: XKF1\[C=0\] PN, PE, PD, VN, VE, VD repeat the message before "
+                               r"unchanged in 93 % of its 600 messages: the EKF was not updating, so the log has no "
+                               r"valid local position")

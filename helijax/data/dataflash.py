@@ -468,6 +468,20 @@ def _check_diverged(log: DataFlashLog, label: str, t, got: dict, note: str) -> N
                                  "position")
 
 
+def _check_frozen(log: DataFlashLog, label: str, got: dict, note: str, during: str) -> None:
+    """An EKF whose PN..VD repeat the message before unchanged on most of the flight was not updating.
+
+    ArduCopter 3.3's passenger EKF1 does so in some flights (76 and 86 % of their messages; below 2 % in the others
+    tried); with half the rows or more at rest, the median-based consistency check cannot see it.
+    """
+    x = np.stack([got[c] for c in ("PN", "PE", "PD", "VN", "VE", "VD")], axis=1)
+    share = float(np.mean(np.all(x[1:] == x[:-1], axis=1))) if len(x) > 1 else 0.0
+    if share > 0.5:
+        raise LogFormatError(f"{log.path}: {label} PN, PE, PD, VN, VE, VD repeat the message before unchanged in "
+                             f"{100 * share:.0f} % of its {len(x)} messages{during}: the EKF was not updating"
+                             f"{'; ' + note if note else ''}, so the log has no valid local position")
+
+
 def _attitude(log: DataFlashLog, opts: DataFlashOptions, ekf: str) -> tuple[Stream, str]:
     source = opts.attitude
     if source == "auto":
@@ -536,8 +550,10 @@ def read_dataflash_flight(path, options: DataFlashOptions = DEFAULT_OPTIONS,
     # the position is judged where the vehicle flew
     keep = flight_windows.inside(t, flight.windows) if flight is not None else np.ones(t.size, bool)
     flown = {k: x[keep] for k, x in got.items()}
-    _check_position(log, label, flown, " of the flight" if flight is not None else "")
+    during = " of the flight" if flight is not None else ""
+    _check_position(log, label, flown, during)
     _check_diverged(log, label, t[keep], flown, passenger_note(params, ekf))
+    _check_frozen(log, label, flown, passenger_note(params, ekf), during)
     r = Stream(label, t, np.stack([got["PN"], got["PE"], got["PD"]], axis=1), where)
     v = Stream(label, t, np.stack([got["VN"], got["VE"], got["VD"]], axis=1), where)
     q, q_note = _attitude(log, options, ekf)
