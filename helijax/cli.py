@@ -19,7 +19,8 @@ from helijax.version import __version__
 
 _PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
 # Subcommand modules, in the order ``helijax --help`` lists them.
-COMMANDS = ("simulate", "import_stanford", "import_log", "fit", "evaluate", "rollout", "export", "mpc", "reproduce")
+COMMANDS = ("simulate", "import_stanford", "import_log", "fit", "evaluate", "rollout", "export", "mpc", "reproduce",
+            "store")
 
 
 class _OneLineParser(argparse.ArgumentParser):

@@ -18,3 +18,10 @@ def toy_parts():
     from helijax.data.toy import make_toy_parts
 
     return make_toy_parts(seed=0, num_parts=12, part_s=4.0, rate_hz=100.0)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _stage_store(tmp_path_factory):
+    """The command line's stage store (helijax.store) in a temporary directory: no test writes store/ into the
+    working tree, and no test reuses a stage another session stored."""
+    os.environ["HELIJAX_STORE"] = str(tmp_path_factory.mktemp("store"))
