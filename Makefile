@@ -76,5 +76,5 @@ mpc-diagnosis: ## why MPC loses flights: each model's stick rates against its da
 	@test -n "$(RUNS)" || { echo "make mpc-diagnosis: no RUNS and no make reproduce report under $(OUT)/ for CONFIG=$(CONFIG); run make reproduce first or pass RUNS=\"run ...\"" >&2; exit 2; }
 	$(PY) -m experiments.mpc_diagnosis $(RUNS) --seed $(SEED) --out $(OUT)/mpc-diagnosis-seed$(SEED) $(if $(OVERWRITE),--overwrite)
 
-clean: ## remove generated data, runs, reports and benchmark results
-	rm -rf data runs reports bench .pytest_cache
+clean: ## remove generated data, the stage store, runs, reports and benchmark results
+	rm -rf data store runs reports bench .pytest_cache

@@ -440,6 +440,19 @@ def _budget_words(choice) -> str:
     return words
 
 
+def stage_table(summary: dict) -> list[str]:
+    """Each stage of the run: reused from the stage store, ran (and stored), or not stored; its wall time."""
+    where = f"`{summary['store']}`" if summary.get("store") else "none (`--no-store`: every stage ran)"
+    lines = ["## Wall time per stage", "", f"Stage store: {where}. A reused stage was read from it "
+             "(the time it took to compute then in brackets); one that ran was computed and stored.", "",
+             "| stage | what | this run | seconds |", "|---|---|---|---:|"]
+    for r in summary["stages"]:
+        then = f" ({r['computed_s']:.1f})" if r["status"] == "reused" and r.get("computed_s") is not None else ""
+        lines.append(f"| {r['name']} | {r['label']} | {r['status']} | {r['seconds']:.1f}{then} |")
+    lines.append(f"| **total** | | | **{sum(r['seconds'] for r in summary['stages']):.1f}** |")
+    return lines
+
+
 def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
     """Write ``run_dir/report.md`` from the run's metrics and study summary; returns its path."""
     paper = PAPER_NUMBERS
@@ -532,10 +545,7 @@ def write_report(run_dir: str, metrics: dict, summary: dict) -> str:
                   "`helijax rollout`, `helijax.load_model`):", ""]
         lines += [f"- {title(m)}: `runs/{os.path.basename(p)}`" for m, p in runs.items()]
         lines.append("")
-    lines += ["## Per maneuver", "", evaluation.markdown_table(metrics), "## Wall time per stage", "",
-              "| stage | seconds |", "|---|---:|"]
-    lines += [f"| {k} | {v:.1f} |" for k, v in summary["stage_seconds"].items()]
-    lines.append(f"| **total** | **{sum(summary['stage_seconds'].values()):.1f}** |")
+    lines += ["## Per maneuver", "", evaluation.markdown_table(metrics), *stage_table(summary)]
     path = os.path.join(run_dir, "report.md")
     with open(path, "w") as fh:
         fh.write("\n".join(lines) + "\n")

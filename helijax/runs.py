@@ -99,6 +99,8 @@ def _check_finite(npz: str, arrays: dict) -> None:
 def config_json(config) -> dict | None:
     if config is None:
         return None
+    if isinstance(config, dict):  # already JSON (a config read back from the stage store)
+        return json.loads(json.dumps(config))
     if dataclasses.is_dataclass(config):
         return json.loads(json.dumps(dataclasses.asdict(config)))
     return {"repr": repr(config)}

@@ -1,67 +1,55 @@
 """The paper's whole study as one function: data, every model, evaluation, figures, report.
 
-``helijax reproduce`` (and ``make reproduce``) call :func:`run_study`. Stages:
+``helijax reproduce`` (and ``make reproduce``) call :func:`run_study`. Its stages, in order (the
+stored ones are functions of :mod:`helijax.study_stages`, kept in the stage store, :mod:`helijax.store`):
 
 1. data — the simulator's preset (cached by :mod:`helijax.sim.cache`) or a
    dataset directory (``--data``, e.g. from ``helijax import-stanford``);
-2. the protocol of Section V (50 Hz, H = 0.5 s, 10 s parts split by part);
-3. the baselines of Section III and the extended Linear Lag ablation;
-4. the ReLU Network Model (Eq. 6–8) with the chosen recipe;
-5. the initialisation ablation (Section V-C, Fig. 4);
-6. train / validation RMS against N (Fig. 6);
-7. beyond the paper: ``relu-deep`` and its multi-step fine-tune, and ``relu-net-ms``: the
-   relu-net of stage 4 K-step fine-tuned through its own rollouts;
-8. multi-step rollouts of every model (0.5, 1, 2 and 5 s);
-9. figures and ``report.md``.
+2. protocol — Section V (50 Hz, H = 0.5 s, 10 s parts split by part);
+3. baselines — Section III (Eq. 3–5) and the extended Linear Lag ablation (stored);
+4. relu-net — the ReLU Network Model (Eq. 6–8) with the chosen recipe (stored);
+5. mlp — the generic MLP, the row to beat (stored);
+6. init-ablation — Section V-C, Fig. 4 (stored);
+7. history-ablation — the no-history ablation (stored);
+8. hidden-unit-sweep — train / validation RMS against N, Fig. 6 (stored);
+9. beyond the paper: relu-deep, relu-deep-multistep (its K-step fine-tune) and relu-net-ms (stage 4's
+   relu-net K-step fine-tuned through its own rollouts) (each stored);
+10. rollout — multi-step rollouts of every stored fit (stored; re-scored alone when ``rollout.*`` changes);
+11. mpc — MPC in the loop on the simulator (stored; re-flown alone when ``mpc.*`` changes);
+12. scores — each model's test-split metrics; figures; ``report.md``, ``metrics.json``, ``study.json``.
 
-No number in the report is typed in: each comes from this run. Every model is
-also saved as a loadable run under ``runs/<model>/`` of the report directory.
+No number in the report is typed in: each comes from this run or from the stored
+result of the same stage, inputs, data and code. Every model is also saved as a
+loadable run under ``runs/<model>/`` of the report directory.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import platform
 import subprocess
-import time
+import tempfile
 from importlib import metadata
 
 import jax
 import numpy as np
 
-from helijax import evaluation, features, models, mpc, outputs, plots, report, rollout, runs, sweeps, training
-from helijax.configs import ReluMultistepRecipe, StudyConfig
+from helijax import evaluation, features, models, outputs, plots, report, runs, stage_runner, sweeps
+from helijax import study_stages as stages
+from helijax.configs import StudyConfig
 from helijax.data import pipeline
 from helijax.dynamics import F_NAMES
-from helijax.fitted import compress, fitted_relu_net
 from helijax.models import base_choice, linear, predict_split, relu
-from helijax.mpc import guards
 from helijax.overrides import digest as overrides_digest
 from helijax.sim import cache
-from helijax.training import multistep
+from helijax.stage_results import Fitted
+from helijax.store import Store
 from helijax.version import __version__
 
 PACKAGES = ("jax", "jaxlib", "numpy", "scipy", "optax", "flax", "orbax-checkpoint", "matplotlib")
-
-
-class Stages:
-    """Stage-by-stage progress on stdout and the wall time of each stage."""
-
-    def __init__(self, total: int, verbose: bool = True):
-        self.total, self.verbose, self.done, self.seconds = total, verbose, 0, {}
-
-    def run(self, name: str, fn, *args, **kwargs):
-        self.done += 1
-        if self.verbose:
-            print(f"[{self.done}/{self.total}] {name} ...", flush=True)
-        t0 = time.perf_counter()
-        out = fn(*args, **kwargs)
-        self.seconds[name] = time.perf_counter() - t0
-        if self.verbose:
-            print(f"[{self.done}/{self.total}] {name}: {self.seconds[name]:.1f} s", flush=True)
-        return out
 
 
 def provenance() -> dict:
@@ -153,27 +141,26 @@ def figure_7(out_dir, prepared, relu_params, key, num_units: int) -> str:
 
 
 class Results:
-    """Every fitted model of a study with its test-split predictions and metrics, by name."""
+    """Every fitted model of a study with its test-split predictions and metrics, by name (scoring, not stored)."""
 
     def __init__(self, prepared):
         self.prepared, self.test = prepared, prepared.splits["test"]
         self.target = np.asarray(features.at_index(self.test.f, self.test.index))
-        self.fitted, self.preds, self.metrics, self.configs = {}, {}, {}, {}
+        self.fitted, self.preds, self.metrics = {}, {}, {}
 
-    def add(self, name, spec, params, config=None):
+    def add(self, name: str, fit: Fitted) -> None:
         """Predict the test split with a fitted model and keep its predictions and metrics."""
-        self.fitted[name] = (spec, params)
-        self.configs[name] = config
-        self.preds[name] = predict_split(spec.predict_window, params, self.test)
+        self.fitted[name] = fit
+        self.preds[name] = predict_split(fit.spec.predict_window, fit.params, self.test)
         self.metrics[name] = evaluation.evaluate_predictions(
             self.preds[name], self.target, self.test.example_maneuver(), self.prepared.maneuver_names, "test")
 
     def save_runs(self, directory, data: dict) -> dict:
         """Every fitted model as a loadable run ``directory/<name>/`` (``helijax evaluate`` opens them)."""
         out = {}
-        for name, (spec, params) in self.fitted.items():
+        for name, fit in self.fitted.items():
             path = os.path.join(directory, name)
-            runs.save_run(path, spec.name, params, self.prepared, config=self.configs[name], data=data)
+            runs.save_run(path, fit.spec.name, fit.params, self.prepared, config=fit.config, data=data)
             out[name] = path
         return out
 
@@ -188,74 +175,118 @@ def report_dir(config: StudyConfig, seed: int, recipe: str, data_label: str, out
 
 def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, data_dir: str | None = None,
               out_root: str = "reports", cache_root: str = cache.DEFAULT_ROOT, progress: bool = True,
-              extensions: bool = True, overwrite: bool = False, overrides: tuple[str, ...] = ()) -> str:
+              extensions: bool = True, overwrite: bool = False, overrides: tuple[str, ...] = (),
+              store_root: str | None = None) -> str:
     """Run the whole study and write ``OUT/<run>/`` (report.md, metrics.json, figures, runs/); returns that path.
 
     The report directory is checked before any work (an existing report is
     replaced only with ``overwrite``) and written through a temporary sibling.
+    Each stage goes through the stage store at ``store_root`` (:mod:`helijax.store`):
+    a stage stored there is read, not computed. ``store_root`` None: a store for
+    this run alone, removed at the end (every stage runs).
     """
     recipe = recipe or config.relu_recipe
     label = os.path.basename(os.path.normpath(data_dir if data_dir else cache.route_dir(
         config.sim_preset, seed, cache_root, config.sim_vehicle, config.sim_via)))
     run_dir = os.path.abspath(report_dir(config, seed, recipe, label, out_root, overrides))
     outputs.check_target(run_dir, "report", overwrite=overwrite)
+    with contextlib.ExitStack() as stack:  # a throwaway store, removed however the run ends
+        if store_root is None:
+            store_root = stack.enter_context(tempfile.TemporaryDirectory(prefix="helijax-store-"))
+            kept = False
+        else:
+            kept = True
+        return _run_study(config, seed, recipe, data_dir, run_dir, cache_root, progress, extensions, overwrite,
+                          overrides, Store(store_root), kept)
+
+
+def _run_study(config, seed, recipe, data_dir, run_dir, cache_root, progress, extensions, overwrite, overrides,
+               store: Store, kept: bool) -> str:
     fly_mpc = extensions and data_dir is None and config.sim_vehicle == "n9"  # the plant is the n9 simulator
-    stages = Stages(total=(12 if extensions else 9) + fly_mpc)
+    total = (14 if extensions else 10) + fly_mpc
+    runner = stage_runner.Runner(store, seed, total, stages.VERSION)
     key = jax.random.PRNGKey(seed)
-    parts, data_path = stages.run("data", cache.load_or_simulate, config.sim_preset, seed, data_dir, cache_root,
-                                  progress, config.sim_vehicle, config.sim_via)
+    parts, data_path = runner.step("data", cache.load_or_simulate, config.sim_preset, seed, data_dir, cache_root,
+                                   progress, config.sim_vehicle, config.sim_via)
+    runner.data = runs.data_hash(data_path)
     p = config.protocol
-    prepared = stages.run("protocol (50 Hz, H, split by part)", pipeline.prepare, parts, p.rate_hz, p.horizon_s,
-                          seed, p.split)
-    res = Results(prepared)
+    prepared = runner.step("protocol", pipeline.prepare, parts, p.rate_hz, p.horizon_s, seed, p.split,
+                           label="protocol (50 Hz, H, split by part)")
+    runner.common = {"prepared": runner.key("prepared", {"protocol": p})}
+
+    main_recipe = config.recipe(recipe)
+    fits, keys = {}, {}
     with outputs.staged(run_dir, "report", overwrite=overwrite) as tmp:
-        stages.run("baselines (Eq. 3-5, extended Linear Lag)", fit_baselines, prepared, config, res)
-        main_recipe = config.recipe(recipe)
-        relu_params, relu_report, relu_s = stages.run(f"relu-net ({relu_stage_label(main_recipe)})",
-                                                      sweeps.fit_relu, prepared, main_recipe,
-                                                      jax.random.fold_in(key, 1), progress)
-        res.add("relu-net", models.get("relu-net"), relu_params, relu_report.config)
-        mlp_s = stages.run("generic MLP (the row to beat)", fit_mlp, prepared, config, key, res, progress)
-        ablation = stages.run("init ablation (gaussian vs exemplar, paper recipe, raw inputs)", sweeps.ablate_init,
-                              prepared, config, jax.random.fold_in(key, 2), progress)
-        history = stages.run("no-history ablation (QL at H = 0 + net on x_t, y_t, ...)", sweeps.history_ablation,
-                             parts, prepared, config, recipe, jax.random.fold_in(key, 8), progress)
-        sweep = stages.run("hidden-unit sweep (Fig. 6)", sweeps.sweep_hidden_units, prepared, config, recipe,
-                           config.fig6_hidden_units, config.fig6_steps, jax.random.fold_in(key, 3))
-        extra = {}
+        def stage(name, compute, label):  # a stored stage, reading what stages.input_keys says it reads
+            value, k = runner.stage(name, stages.subtree(name, config, recipe), compute, label=label,
+                                    inputs=stages.input_keys(name, keys, config))
+            keys.update(dict.fromkeys(stages.produces(name), k))
+            return value
+
+        fits.update(stage("baselines", lambda: stages.fit_baselines(prepared, config.linear),
+                          "baselines (Eq. 3-5, extended Linear Lag)"))
+        fits["relu-net"] = stage("relu-net", lambda: stages.fit_relu_net(prepared, main_recipe, key, progress),
+                                 f"relu-net ({relu_stage_label(main_recipe)})")
+        fits["mlp"] = stage("mlp", lambda: stages.fit_mlp(prepared, config.mlp, key, progress),
+                            "generic MLP (the row to beat)")
+        ablation = stage("init-ablation", lambda: stages.init_ablation(prepared, config, key, progress),
+                         "init ablation (gaussian vs exemplar, paper recipe, raw inputs)")
+        history = stage("history-ablation",
+                        lambda: stages.history_ablation(parts, prepared, config, recipe, key, progress),
+                        "no-history ablation (QL at H = 0 + net on x_t, y_t, ...)")
+        sweep = stage("hidden-unit-sweep", lambda: stages.hidden_unit_sweep(prepared, config, recipe, key),
+                      "hidden-unit sweep (Fig. 6)")
+        roll = block = None
         if extensions:
-            extra = stages.run("beyond the paper: relu-deep, multi-step fine-tune", fit_extensions, prepared,
-                               config, key, res, progress)
+            fits["relu-deep"] = stage("relu-deep", lambda: stages.fit_relu_deep(prepared, config.deep, key, progress),
+                                      "beyond the paper: relu-deep")
+            fits["relu-deep-multistep"] = stage(
+                "relu-deep-multistep",
+                lambda: stages.fine_tune_relu_deep(prepared, config.multistep, fits["relu-deep"], key, progress),
+                "relu-deep multi-step fine-tune")
             ms = config.relu_multistep
             ks = " -> ".join(str(k) for k in (ms.curriculum or (ms.rollout_steps,)))
-            extra["relu-net-ms"] = stages.run(f"relu-net K-step fine-tune (K = {ks})", fine_tune_relu, prepared,
-                                              config, main_recipe, relu_params, key, res, progress)
-            extra["rollout"] = stages.run("multi-step rollouts of every model", rollouts, prepared, config, res)
-        mpc_flights = None
+            fits["relu-net-ms"] = stage(
+                "relu-net-ms",
+                lambda: stages.fine_tune_relu_net(prepared, ms, main_recipe, fits["relu-net"], key, progress),
+                f"relu-net K-step fine-tune (K = {ks})")
+            roll = stage("rollout", lambda: stages.rollouts(prepared, config.rollout, fits),
+                         "multi-step rollouts of every model")
         if fly_mpc:
-            label = f"MPC in the loop ({', '.join(t.name for t in config.mpc.tasks)})"
-            extra["mpc"], mpc_flights = stages.run(label, fly_models, prepared, config, res, seed, progress)
+            flown = {m: fits[m] for m in config.mpc.models if m in fits}
+            flight = stage("mpc", lambda: stages.fly(prepared, config.mpc, flown, seed, progress),
+                           f"MPC in the loop ({', '.join(t.name for t in config.mpc.tasks)})")
+            block = flight["block"]
+        res = runner.step("scores", score, prepared, fits, label="test-split scores of every model")
+        if roll is not None:  # the rollout stage's blocks, merged here (the stage changes nothing in place)
+            for m, b in roll["models"].items():
+                res.metrics[m]["rollout"] = b
         metrics = evaluation.with_improvement(res.metrics)
-        figs = stages.run("figures", make_figures, tmp, prepared, metrics, res.preds, res.target, relu_params,
-                          ablation, sweep, extra, config, key)
-        if mpc_flights is not None:
-            figs["mpc"] = str(plots.mpc_trajectories(mpc.figure_data(extra["mpc"], mpc_flights),
-                                                     os.path.join(tmp, "mpc.png")))
-        run_paths = res.save_runs(os.path.join(tmp, "runs"), {"path": data_path, "sha256": runs.data_hash(data_path)})
+        relu = fits["relu-net"]
+        extra = {name: fits[name].facts for name in ("relu-deep", "relu-deep-multistep") if name in fits}
+        if "relu-net-ms" in fits:
+            extra["relu-net-ms"] = fits["relu-net-ms"].facts
+        figs = runner.step("figures", make_figures, tmp, prepared, metrics, res.preds, res.target, relu.params,
+                           ablation, sweep, roll is not None, config, key)
+        if block is not None:
+            figs["mpc"] = str(plots.mpc_trajectories(flight["figure"], os.path.join(tmp, "mpc.png")))
+        run_paths = res.save_runs(os.path.join(tmp, "runs"), {"path": data_path, "sha256": runner.data})
+        rollout_summary = None if roll is None else {k: roll[k] for k in ("config", "wall_s", "total_wall_s")}
         summary = {"config": dataclasses.asdict(config), "overrides": list(overrides), "seed": seed,
-                   "recipe": dataclasses.asdict(relu_report.config),
-                   "relu_choice": relu_report.choice,
+                   "recipe": relu.facts["recipe"],
+                   "relu_choice": relu.facts["choice"],
                    "data": data_path, "data_meta": parts.meta, "num_parts": parts.num_parts,
                    "split_parts": {k: s.parts.num_parts for k, s in prepared.splits.items()},
                    "split_examples": {k: s.num_examples for k, s in prepared.splits.items()},
-                   "dropped_parts": prepared.dropped_parts, "relu_seconds": relu_s, "mlp_seconds": mlp_s,
-                   "relu_base": base_summary(relu_params["base"]),
-                   "relu_best_val_rms": relu_report.best_val, "ablation": ablation, "sweep": sweep,
+                   "dropped_parts": prepared.dropped_parts, "relu_seconds": relu.facts["seconds"],
+                   "mlp_seconds": fits["mlp"].facts["seconds"],
+                   "relu_base": base_summary(relu.params["base"]),
+                   "relu_best_val_rms": relu.facts["best_val"], "ablation": ablation, "sweep": sweep,
                    "history_ablation": history,
                    "omega_extrapolation": sweeps.omega_extrapolation(prepared, config.extrapolation_lags),
-                   "extensions": {k: v for k, v in extra.items() if k not in ("rollout", "mpc")},
-                   "rollout": extra.get("rollout"), "mpc": extra.get("mpc"),
-                   "stage_seconds": stages.seconds,
+                   "extensions": extra, "rollout": rollout_summary, "mpc": block,
+                   "store": store.root if kept else None, "stages": runner.summary(),
+                   "stage_seconds": {r.name: r.seconds for r in runner.records},
                    "figures": {k: os.path.join(run_dir, os.path.relpath(v, tmp)) for k, v in figs.items()},
                    "runs": {k: os.path.join(run_dir, os.path.relpath(v, tmp)) for k, v in run_paths.items()},
                    "device": str(jax.devices()[0].device_kind), "provenance": provenance()}
@@ -264,8 +295,17 @@ def run_study(config: StudyConfig, *, seed: int = 0, recipe: str | None = None, 
         # study.json last: it is the marker of a complete report directory.
         with open(os.path.join(tmp, "study.json"), "w") as fh:
             json.dump(outputs.jsonable(summary), fh, indent=1)
-    print(f"report: {os.path.join(run_dir, 'report.md')}  (total {sum(stages.seconds.values()) / 60:.1f} min)")
+    print(f"report: {os.path.join(run_dir, 'report.md')}  (total {sum(r.seconds for r in runner.records) / 60:.1f} "
+          f"min; {sum(r.status == stage_runner.REUSED for r in runner.records)} stages reused)")
     return run_dir
+
+
+def score(prepared, fits: dict) -> Results:
+    """Every fit's test-split predictions and metrics (cheap: one pass of each model, never stored)."""
+    res = Results(prepared)
+    for name, fit in fits.items():
+        res.add(name, fit)
+    return res
 
 
 def relu_stage_label(recipe) -> str:
@@ -278,21 +318,6 @@ def relu_stage_label(recipe) -> str:
     return f"N = {recipe.hidden_units}, {recipe.name}"
 
 
-def fit_baselines(prepared, config: StudyConfig, res: Results) -> None:
-    """The closed-form models of Section III and V-E, evaluated on the test split."""
-    for name in models.CLOSED_FORM:
-        params, _ = training.fit(name, prepared, config.linear)
-        res.add(name, models.get(name), params, config.linear)
-
-
-def fit_mlp(prepared, config: StudyConfig, key, res: Results, progress: bool = False) -> float:
-    """The generic MLP on the same windows and split: the row every helijax model has to beat."""
-    t0 = time.perf_counter()
-    params, _ = training.fit("mlp", prepared, config.mlp, jax.random.fold_in(key, 6), progress=progress)
-    res.add("mlp", models.get("mlp"), params, config.mlp)
-    return time.perf_counter() - t0
-
-
 def base_summary(base) -> dict:
     """Which closed-form model relu-net's frozen base is, per component (a mixed base says so)."""
     info = base.info_dict()
@@ -302,53 +327,8 @@ def base_summary(base) -> dict:
             "rule": info.get("rule")}
 
 
-def fit_extensions(prepared, config: StudyConfig, key, res: Results, progress: bool = False) -> dict:
-    """relu-deep and its multi-step fine-tune, evaluated like every other model."""
-    spec = models.get("relu-deep")
-    t0 = time.perf_counter()
-    params, _ = training.fit("relu-deep", prepared, config.deep, jax.random.fold_in(key, 4), progress=progress)
-    out = {"relu-deep": {"config": dataclasses.asdict(config.deep), "seconds": time.perf_counter() - t0}}
-    t0 = time.perf_counter()
-    tuned, _ = multistep.fine_tune(params, prepared, config.multistep, jax.random.fold_in(key, 5), progress=progress)
-    out["relu-deep-multistep"] = {"config": dataclasses.asdict(config.multistep), "seconds": time.perf_counter() - t0}
-    res.add("relu-deep", spec, params, config.deep)
-    res.add("relu-deep-multistep", spec, tuned, config.multistep)
-    return out
-
-
-def fine_tune_relu(prepared, config: StudyConfig, recipe, relu_params, key, res: Results, progress: bool = False):
-    """``relu-net-ms``: the study's relu-net, its η heads K-step fine-tuned (the base and the one-step fit reused)."""
-    t0 = time.perf_counter()
-    tuned, report = multistep.fine_tune_relu(relu_params, prepared, config.relu_multistep, jax.random.fold_in(key, 9),
-                                             progress=progress)
-    seconds = time.perf_counter() - t0
-    res.add("relu-net-ms", models.get("relu-net-ms"), tuned, ReluMultistepRecipe(recipe, config.relu_multistep))
-    return {"config": dataclasses.asdict(config.relu_multistep), "seconds": seconds,
-            "kept": report.history[-1].get("kept"), "best_val_score": report.best_val, "history": report.history}
-
-
-def fly_models(prepared, config: StudyConfig, res: Results, seed: int, progress: bool = False):
-    """The report's MPC table: each of ``config.mpc.models`` steering the simulator (``helijax.mpc``)."""
-    fitted = {m: res.fitted[m] for m in config.mpc.models if m in res.fitted}
-    models_ = mpc.models_from_fitted(fitted, prepared.rate_hz, prepared.num_lags, prepared.control_names)
-    for m, model in models_.items():  # the real-time controller's relu-net (make bench)
-        if config.mpc.relu_compressed and fitted_relu_net(model):
-            models_[m], _ = compress(model, prepared, config.mpc.relu_compress)
-    rng = guards.data_range(prepared.splits["train"], config.mpc.guard)  # every model's data is the study's
-    return mpc.evaluate_models(models_, config.mpc, seed=seed, progress=progress, ranges=dict.fromkeys(models_, rng))
-
-
-def rollouts(prepared, config: StudyConfig, res: Results) -> dict:
-    """Multi-step rollouts of every fitted model on the test split; adds a ``rollout`` block to each metrics entry."""
-    block = evaluation.evaluate_rollouts({m: (spec.predict_window, p) for m, (spec, p) in res.fitted.items()},
-                                         prepared.splits["test"], prepared.maneuver_names,
-                                         rollout.with_envelope(config.rollout, prepared.splits["train"]))
-    for m, b in block["models"].items():
-        res.metrics[m]["rollout"] = b
-    return {"config": block["config"], "wall_s": block["wall_s"], "total_wall_s": block["total_wall_s"]}
-
-
-def make_figures(run_dir, prepared, metrics, preds, target, relu_params, ablation, sweep, extra, config, key):
+def make_figures(run_dir, prepared, metrics, preds, target, relu_params, ablation, sweep, with_rollouts: bool, config,
+                 key):
     paper_pair = {m: preds[m] for m in ("linear-accel", "relu-net")}
     figs = {"fig3": figure_3(run_dir, prepared, paper_pair, target, config.fig3_parts),
             "fig3_gallery": figure_3_gallery(run_dir, prepared, paper_pair, target)}
@@ -361,7 +341,7 @@ def make_figures(run_dir, prepared, metrics, preds, target, relu_params, ablatio
                                                [r["val_rms"] for r in sweep], os.path.join(run_dir, "fig6_hidden.png"),
                                                seconds=[r["seconds"] for r in sweep]))
     figs["fig7"] = figure_7(run_dir, prepared, relu_params, jax.random.fold_in(key, 7), config.fig7_units)
-    if "rollout" in extra:
+    if with_rollouts:
         curves = {m: e["rollout"] for m, e in metrics.items() if "rollout" in e}
         for q, unit in (("v", "m/s"), ("attitude", "deg")):
             t = next(iter(curves.values()))["curve"]["t_s"]

@@ -1,8 +1,8 @@
 """The house rules, read from the source with ``ast``: imports point down the layers, never in a cycle.
 
-Layers (README "What is where"): 0 errors, version, configs, overrides, outputs, text; 1 rotations,
-dynamics, features; 2 data, sim; 3 models; 4 training; 5 evaluation, rollout,
-runs, fitted; 6 study, report, plots, sweeps; 7 commands, cli. A module may
+Layers (README "What is where"): 0 errors, version, configs, overrides, outputs, text, store; 1 rotations,
+dynamics, features; 2 data, sim; 3 models; 4 training; 5 evaluation, rollout, runs, fitted, mpc,
+stage_results; 6 study, study_stages, stage_runner, report, plots, sweeps; 7 commands, cli. A module may
 import its own layer or lower ones. Function-local imports are only for heavy
 optional dependencies (orbax, matplotlib).
 """
@@ -14,13 +14,13 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "helijax"
 LAYERS = {
-    "errors": 0, "version": 0, "configs": 0, "outputs": 0, "text": 0, "overrides": 0,
+    "errors": 0, "version": 0, "configs": 0, "outputs": 0, "text": 0, "overrides": 0, "store": 0,
     "rotations": 1, "dynamics": 1, "features": 1,
     "data": 2, "sim": 2,
     "models": 3,
     "training": 4,
-    "evaluation": 5, "rollout": 5, "runs": 5, "fitted": 5, "mpc": 5,
-    "study": 6, "report": 6, "plots": 6, "sweeps": 6,
+    "evaluation": 5, "rollout": 5, "runs": 5, "fitted": 5, "mpc": 5, "stage_results": 5,
+    "study": 6, "report": 6, "plots": 6, "sweeps": 6, "study_stages": 6, "stage_runner": 6,
     "commands": 7, "cli": 7,
 }
 LOCAL_IMPORTS_ALLOWED = ("orbax", "matplotlib")

@@ -15,6 +15,11 @@ from helijax.configs import MpcSolver
 from helijax.data import pipeline
 from helijax.stage_results import Fitted, load_value, save_value
 
+
+class Killed(BaseException):
+    """A kill mid-write (a BaseException, like KeyboardInterrupt: no ``except Exception`` catches it)."""
+
+
 BASE = dict(stage="relu-net", version=1, config={"recipe": {"hidden_units": 16, "steps": 100}}, seed=0,
             inputs={"prepared": "a" * 64}, data="d" * 64, code="c" * 64)
 
@@ -72,9 +77,9 @@ def test_an_interrupted_write_leaves_no_entry(tmp_path):
 
     def half(tmp):
         _write_json({"rms": 1.0})(tmp)
-        raise KeyboardInterrupt  # killed mid-write, after the value but before the marker
+        raise Killed  # killed mid-write, after the value but before the marker
 
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(Killed):
         st.put(key(), {"stage": "relu-net"}, half)
     assert not st.has(key()) and st.open(key()) is None
     assert os.listdir(st.root) == []  # not even the temporary sibling

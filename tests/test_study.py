@@ -64,7 +64,8 @@ def test_reproduce_writes_report_metrics_and_figures(run_dir):
     mean = metrics["relu-net"]["mean_improvement_pct"]
     assert mean["all_six"] == pytest.approx(np.mean([metrics["relu-net"]["improvement_pct"][c] for c in
                                                      ("fv_x", "fv_y", "fv_z", "fw_x", "fw_y", "fw_z")]))
-    assert "relu-net K-step fine-tune (K = 5)" in summary["stage_seconds"]
+    assert "relu-net-ms" in summary["stage_seconds"]
+    assert {r["name"]: r["label"] for r in summary["stages"]}["relu-net-ms"] == "relu-net K-step fine-tune (K = 5)"
     # the fine-tune never saves a model worse on validation rollouts than its one-step start
     ms = summary["extensions"]["relu-net-ms"]
     assert ms["best_val_score"][0] <= 1.0 and ms["kept"]

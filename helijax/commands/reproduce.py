@@ -3,7 +3,7 @@
 import dataclasses
 import json
 
-from helijax import configs, overrides, study
+from helijax import configs, overrides, store, study
 from helijax.commands.common import nonnegative_int
 from helijax.data import pipeline
 from helijax.data.dataset import load_dataset
@@ -24,6 +24,10 @@ def register(sub):
                    help="reports root; the run goes to OUT/<data>-<config>-<recipe>-seed<S>")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report of the same run")
     p.add_argument("--cache", default=cache.DEFAULT_ROOT, help="where simulated data sets are cached")
+    p.add_argument("--store", default=None,
+                   help="the stage store: each stage's result is kept there and reused by a later run with the same "
+                        f"settings, data and code (default ${store.ENV}, else store/ beside --cache)")
+    p.add_argument("--no-store", action="store_true", help="keep no stage results: every stage runs")
     p.add_argument("--paper-only", action="store_true", help="skip the beyond-the-paper models and rollouts")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
@@ -57,5 +61,6 @@ def run(args):
         config = dataclasses.replace(config, sim_vehicle=args.vehicle)
     study.run_study(config, seed=args.seed, recipe=args.recipe, data_dir=args.data,
                     out_root=args.out, cache_root=args.cache, progress=not args.quiet,
-                    extensions=not args.paper_only, overwrite=args.overwrite, overrides=tuple(args.overrides))
+                    extensions=not args.paper_only, overwrite=args.overwrite, overrides=tuple(args.overrides),
+                    store_root=None if args.no_store else (args.store or store.default_root(args.cache)))
     return 0
