@@ -8,12 +8,13 @@ data, the protocol, scoring, figures) are timed the same way.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 from helijax import store as store_
 from helijax.stage_results import load_value, save_value
 
-REUSED, RAN, NOT_STORED = "reused", "ran", "not stored"
+REUSED, RAN, RESUMED, NOT_STORED = "reused", "ran", "resumed", "not stored"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,7 +23,7 @@ class StageRecord:
 
     name: str  # fixed stage name (the same in every run, so two runs' tables line up)
     label: str  # what it does, in words (may name config values)
-    status: str  # REUSED | RAN | NOT_STORED
+    status: str  # REUSED | RAN | RESUMED (ran on from a killed run's checkpoints) | NOT_STORED
     seconds: float  # wall time of this run's step (reading the entry, when reused)
     key: str | None = None  # the store key (None: not stored)
     computed_s: float | None = None  # wall time of the computation that made the entry
@@ -55,11 +56,14 @@ class Runner:
         return store_.stage_key(name, self.version, config, self.seed, {**self.common, **(inputs or {})},
                                 self.data)
 
-    def stage(self, name: str, config, compute, *, inputs: dict[str, str] | None = None, label: str | None = None):
+    def stage(self, name: str, config, compute, *, inputs: dict[str, str] | None = None, label: str | None = None,
+              work: bool = False):
         """Stage ``name``: its stored result if its key is in the store, else ``compute()`` kept there.
 
-        ``-> (value, key)``; the value is always the one read back from the entry, so a run that computed a
-        stage and a later run that reused it continue from the same numbers.
+        ``work``: ``compute(work_dir)`` gets the stage's fixed working directory (:meth:`Store.work_dir`) for
+        its checkpoints, so a stage killed before its entry was written resumes there. ``-> (value, key)``; the
+        value is always the one read back from the entry, so a run that computed a stage and a later run that
+        reused it continue from the same numbers.
         """
         label = label or name
         inputs = {**self.common, **(inputs or {})}
@@ -76,11 +80,20 @@ class Runner:
             self._record(StageRecord(name, label, REUSED, seconds, key, computed), quiet=True)
             return value, key
         self._say(f"{label} ...")
-        value = compute()
-        computed = time.perf_counter() - t0
-        path = self.store.put(key, recipe, lambda tmp: save_value(tmp, value), computed_s=computed)
+        status = RAN
+        if work:
+            with self.store.work_dir(key) as work_dir:
+                status = RESUMED if os.listdir(work_dir) else RAN
+                value = compute(work_dir)
+                computed = time.perf_counter() - t0
+                path = self.store.put(key, recipe, lambda tmp: save_value(tmp, value), computed_s=computed)
+                self.store.finish_work(key, work_dir)
+        else:
+            value = compute()
+            computed = time.perf_counter() - t0
+            path = self.store.put(key, recipe, lambda tmp: save_value(tmp, value), computed_s=computed)
         value = load_value(path)
-        self._record(StageRecord(name, label, RAN, time.perf_counter() - t0, key, computed))
+        self._record(StageRecord(name, label, status, time.perf_counter() - t0, key, computed))
         return value, key
 
     def _record(self, record: StageRecord, quiet: bool = False) -> None:

@@ -15,7 +15,8 @@ key changes; change nothing and a second run finds every entry.
 Layout, beside the data cache (``ROOT/store`` for the cache ``ROOT/data``)::
 
     STORE/<key>/entry.json    the marker: stage, version, the key's recipe, created; its mtime is 'last used'
-    STORE/<key>/value.json    the result (helijax.stored_values: JSON, arrays in .npz beside it)
+    STORE/<key>/value.json    the result (helijax.stage_results: JSON, arrays in .npz beside it)
+    STORE/.work/<key>/        a training stage's checkpoints while it runs (a killed run resumes from them)
 
 Like the data cache (:mod:`helijax.sim.cache`), an entry is written into a
 temporary sibling and renamed into place whole, so a crash leaves no entry and
@@ -26,7 +27,9 @@ marked by a helijax ``entry.json``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import functools
 import hashlib
 import json
@@ -39,6 +42,7 @@ from helijax import outputs
 from helijax.errors import HelijaxError
 
 MARKER = "entry.json"
+WORK = ".work"  # STORE/.work/<key>/: a training stage's checkpoints until its entry is written
 STORE_FORMAT = 1
 _TMP_PREFIX = ".tmp-"
 _PACKAGE_DIR = os.path.dirname(os.path.abspath(__file__))
@@ -170,6 +174,39 @@ class Store:
             raise
         return self.path(key)
 
+    @contextlib.contextmanager
+    def work_dir(self, key: str):
+        """Yield the fixed working directory of ``key``'s computation (``STORE/.work/<key>``), locked.
+
+        A training stage keeps its checkpoints there, so a killed run resumes from them. While another run
+        holds the lock (the same stage computed twice at once), this one works in a private temporary
+        directory instead and resumes nothing. :meth:`finish_work` removes the directory once the entry exists.
+        """
+        base = os.path.join(self.root, WORK)
+        os.makedirs(base, exist_ok=True)
+        lock = open(os.path.join(base, f"{key}.lock"), "a")
+        try:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                with tempfile.TemporaryDirectory(prefix=f"{_TMP_PREFIX}{key[:16]}-", dir=base) as tmp:
+                    yield tmp
+                return
+            path = os.path.join(base, key)
+            os.makedirs(path, exist_ok=True)
+            yield path
+        finally:
+            lock.close()  # closing the file releases the lock
+
+    def finish_work(self, key: str, path: str) -> None:
+        """Remove ``key``'s working directory ``path`` (its entry is written: nothing is left to resume); a private
+        one of :meth:`work_dir` is left to its context (it is another run's fixed directory that is locked)."""
+        if os.path.abspath(path) != os.path.join(self.root, WORK, key):
+            return
+        shutil.rmtree(path, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            os.remove(os.path.join(self.root, WORK, f"{key}.lock"))
+
     def entries(self) -> list[Entry]:
         """Every complete helijax entry, oldest use first."""
         if not os.path.isdir(self.root):
@@ -186,8 +223,9 @@ class Store:
         return sorted(out, key=lambda e: e.last_used)
 
     def gc(self, older_than_days: float | None = None, everything: bool = False, now: float | None = None) -> list[str]:
-        """Remove helijax entries unused for ``older_than_days`` (or all of them with ``everything``), and the
-        temporary directories of writers dead for a day; returns the removed paths. Foreign files stay."""
+        """Remove helijax entries unused for ``older_than_days`` (or all of them with ``everything``), working
+        directories of killed stages as old (:meth:`work_dir`, unless a run holds them), and the temporary
+        directories of writers dead for a day; returns the removed paths. Foreign files stay."""
         if not everything and older_than_days is None:
             raise StoreError("store gc: say what to remove (--older-than DAYS or --all)")
         if older_than_days is not None and not older_than_days >= 0:
@@ -198,6 +236,19 @@ class Store:
             if everything or now - entry.last_used > older_than_days * 86400.0:
                 shutil.rmtree(entry.path)
                 removed.append(entry.path)
+        work = os.path.join(self.root, WORK)
+        for name in sorted(os.listdir(work)) if os.path.isdir(work) else []:
+            path = os.path.join(work, name)
+            if os.path.isdir(path) and not name.startswith(_TMP_PREFIX) and (
+                    everything or now - os.path.getmtime(path) > older_than_days * 86400.0):
+                with open(os.path.join(work, f"{name}.lock"), "a") as lock:
+                    try:
+                        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    except BlockingIOError:
+                        continue  # a run is computing it now
+                    shutil.rmtree(path, ignore_errors=True)
+                    os.remove(os.path.join(work, f"{name}.lock"))
+                removed.append(path)
         if os.path.isdir(self.root):
             for name in os.listdir(self.root):
                 path = os.path.join(self.root, name)

@@ -217,18 +217,18 @@ def _run_study(config, seed, recipe, data_dir, run_dir, cache_root, progress, ex
     main_recipe = config.recipe(recipe)
     fits, keys = {}, {}
     with outputs.staged(run_dir, "report", overwrite=overwrite) as tmp:
-        def stage(name, compute, label):  # a stored stage, reading what stages.input_keys says it reads
+        def stage(name, compute, label, work=False):  # a stored stage, reading what stages.input_keys says
             value, k = runner.stage(name, stages.subtree(name, config, recipe), compute, label=label,
-                                    inputs=stages.input_keys(name, keys, config))
+                                    inputs=stages.input_keys(name, keys, config), work=work)
             keys.update(dict.fromkeys(stages.produces(name), k))
             return value
 
         fits.update(stage("baselines", lambda: stages.fit_baselines(prepared, config.linear),
                           "baselines (Eq. 3-5, extended Linear Lag)"))
-        fits["relu-net"] = stage("relu-net", lambda: stages.fit_relu_net(prepared, main_recipe, key, progress),
-                                 f"relu-net ({relu_stage_label(main_recipe)})")
-        fits["mlp"] = stage("mlp", lambda: stages.fit_mlp(prepared, config.mlp, key, progress),
-                            "generic MLP (the row to beat)")
+        fits["relu-net"] = stage("relu-net", lambda wd: stages.fit_relu_net(prepared, main_recipe, key, progress, wd),
+                                 f"relu-net ({relu_stage_label(main_recipe)})", work=True)
+        fits["mlp"] = stage("mlp", lambda wd: stages.fit_mlp(prepared, config.mlp, key, progress, wd),
+                            "generic MLP (the row to beat)", work=True)
         ablation = stage("init-ablation", lambda: stages.init_ablation(prepared, config, key, progress),
                          "init ablation (gaussian vs exemplar, paper recipe, raw inputs)")
         history = stage("history-ablation",
@@ -238,12 +238,14 @@ def _run_study(config, seed, recipe, data_dir, run_dir, cache_root, progress, ex
                       "hidden-unit sweep (Fig. 6)")
         roll = block = None
         if extensions:
-            fits["relu-deep"] = stage("relu-deep", lambda: stages.fit_relu_deep(prepared, config.deep, key, progress),
-                                      "beyond the paper: relu-deep")
+            fits["relu-deep"] = stage("relu-deep",
+                                      lambda wd: stages.fit_relu_deep(prepared, config.deep, key, progress, wd),
+                                      "beyond the paper: relu-deep", work=True)
             fits["relu-deep-multistep"] = stage(
                 "relu-deep-multistep",
-                lambda: stages.fine_tune_relu_deep(prepared, config.multistep, fits["relu-deep"], key, progress),
-                "relu-deep multi-step fine-tune")
+                lambda wd: stages.fine_tune_relu_deep(prepared, config.multistep, fits["relu-deep"], key, progress,
+                                                      wd),
+                "relu-deep multi-step fine-tune", work=True)
             ms = config.relu_multistep
             ks = " -> ".join(str(k) for k in (ms.curriculum or (ms.rollout_steps,)))
             fits["relu-net-ms"] = stage(

@@ -16,7 +16,9 @@ and nothing else of the config, goes into the stage's key.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 import time
 
 import jax
@@ -27,6 +29,7 @@ from helijax.fitted import compress, fitted_relu_net
 from helijax.mpc import guards
 from helijax.stage_results import Fitted
 from helijax.training import multistep
+from helijax.training.checkpoints import Checkpoints
 
 # Bump a stage's version when its result changes meaning for the same inputs (the code id already
 # changes with any source edit; a version names the change in the entry).
@@ -139,38 +142,69 @@ def fit_baselines(prepared, linear) -> dict[str, Fitted]:
     return out
 
 
-def fit_relu_net(prepared, recipe, key, progress: bool = False) -> Fitted:
-    """The ReLU Network Model (Eq. 6–8) with the study's recipe; its facts hold what the fit chose."""
-    params, report, seconds = sweeps.fit_relu(prepared, recipe, jax.random.fold_in(key, 1), progress)
+def checkpoint_dir(work_dir: str | None) -> str | None:
+    """Where a training stage keeps its checkpoints in its working directory (None: keeps none)."""
+    return None if work_dir is None else os.path.join(work_dir, "checkpoints")
+
+
+@contextlib.contextmanager
+def resumable(work_dir: str | None, name: str, prepared, config):
+    """:class:`Checkpoints` of a fine-tune in ``work_dir``, resumed when it holds some (None: no checkpoints)."""
+    if work_dir is None:
+        yield None
+        return
+    ckpt = Checkpoints(checkpoint_dir(work_dir), training.run_identity(name, prepared, config),
+                       max_to_keep=config.max_to_keep, resume=True)
+    try:
+        yield ckpt
+    finally:
+        ckpt.close()
+
+
+def fit_relu_net(prepared, recipe, key, progress: bool = False, work_dir: str | None = None) -> Fitted:
+    """The ReLU Network Model (Eq. 6–8) with the study's recipe; its facts hold what the fit chose.
+
+    ``work_dir``: checkpoints there, and a killed fit resumes from them (here and in the other fits)."""
+    t0 = time.perf_counter()
+    params, report = training.fit("relu-net", prepared, recipe, jax.random.fold_in(key, 1), progress=progress,
+                                  checkpoint_dir=checkpoint_dir(work_dir), resume=True)
+    seconds = time.perf_counter() - t0
     ran = recipe_json(report.config)
     return Fitted("relu-net", params, ran, {"recipe": ran, "choice": report.choice, "best_val": report.best_val,
                                             "seconds": seconds})
 
 
-def fit_mlp(prepared, mlp_config, key, progress: bool = False) -> Fitted:
+def fit_mlp(prepared, mlp_config, key, progress: bool = False, work_dir: str | None = None) -> Fitted:
     """The generic MLP on the same windows and split: the row every helijax model has to beat."""
     t0 = time.perf_counter()
-    params, _ = training.fit("mlp", prepared, mlp_config, jax.random.fold_in(key, 6), progress=progress)
+    params, _ = training.fit("mlp", prepared, mlp_config, jax.random.fold_in(key, 6), progress=progress,
+                             checkpoint_dir=checkpoint_dir(work_dir), resume=True)
     return Fitted("mlp", params, recipe_json(mlp_config), {"seconds": time.perf_counter() - t0})
 
 
-def fit_relu_deep(prepared, deep, key, progress: bool = False) -> Fitted:
+def fit_relu_deep(prepared, deep, key, progress: bool = False, work_dir: str | None = None) -> Fitted:
     """relu-deep, one step ahead, on relu-net's free-run base."""
     t0 = time.perf_counter()
-    params, _ = training.fit("relu-deep", prepared, deep, jax.random.fold_in(key, 4), progress=progress)
+    params, _ = training.fit("relu-deep", prepared, deep, jax.random.fold_in(key, 4), progress=progress,
+                             checkpoint_dir=checkpoint_dir(work_dir), resume=True)
     return Fitted("relu-deep", params, recipe_json(deep), {"config": recipe_json(deep),
                                                           "seconds": time.perf_counter() - t0})
 
 
-def fine_tune_relu_deep(prepared, ms, deep_fit: Fitted, key, progress: bool = False) -> Fitted:
+def fine_tune_relu_deep(prepared, ms, deep_fit: Fitted, key, progress: bool = False,
+                        work_dir: str | None = None) -> Fitted:
     """relu-deep's K-step fine-tune (the stored relu-deep its start)."""
     t0 = time.perf_counter()
-    tuned, _ = multistep.fine_tune(deep_fit.params, prepared, ms, jax.random.fold_in(key, 5), progress=progress)
+    with resumable(work_dir, "relu-deep-multistep", prepared, ms) as ckpt:
+        tuned, _ = multistep.fine_tune(deep_fit.params, prepared, ms, jax.random.fold_in(key, 5), checkpoints=ckpt,
+                                       progress=progress)
     return Fitted("relu-deep", tuned, recipe_json(ms), {"config": recipe_json(ms), "seconds": time.perf_counter() - t0})
 
 
 def fine_tune_relu_net(prepared, ms, recipe, relu_fit: Fitted, key, progress: bool = False) -> Fitted:
-    """``relu-net-ms``: the study's relu-net, its η heads K-step fine-tuned (the base and one-step fit reused)."""
+    """``relu-net-ms``: the study's relu-net, its η heads K-step fine-tuned (the base and one-step fit reused).
+
+    Not checkpointed: :func:`helijax.training.multistep.fine_tune_relu` takes no checkpoints yet."""
     t0 = time.perf_counter()
     tuned, report = multistep.fine_tune_relu(relu_fit.params, prepared, ms, jax.random.fold_in(key, 9),
                                              progress=progress)

@@ -177,3 +177,22 @@ def test_a_store_path_that_is_a_file_is_one_line(tmp_path):
     (tmp_path / "f").write_text("x")
     with pytest.raises(store.StoreError, match="is not a directory"):
         store.Store(tmp_path / "f")
+
+
+def test_a_work_dir_is_fixed_locked_and_kept_until_its_entry_is_written(tmp_path):
+    st = store.Store(tmp_path / "store")
+    with st.work_dir(key()) as first:
+        assert first == os.path.join(st.root, store.WORK, key())
+        open(os.path.join(first, "checkpoint"), "w").close()
+        with st.work_dir(key()) as other:  # the same stage computed by a second run at once: apart, no resume
+            assert other != first and os.listdir(other) == []
+            st.finish_work(key(), other)
+        assert os.listdir(first) == ["checkpoint"]  # the second run's end leaves the first run's work alone
+        assert st.gc(everything=True) == []  # held by a run: not removed
+    with st.work_dir(key()) as again:  # a killed run's checkpoints wait for the next run
+        assert again == first and os.listdir(again) == ["checkpoint"]
+    assert st.gc(older_than_days=1) == []  # used just now
+    assert st.gc(everything=True) == [first] and not os.path.exists(first)
+    with st.work_dir(key()) as done:
+        st.finish_work(key(), done)
+    assert os.listdir(os.path.join(st.root, store.WORK)) == []

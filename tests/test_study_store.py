@@ -4,6 +4,7 @@ metrics.json byte for byte; a changed setting reruns only the stages that read i
 import dataclasses
 import json
 import os
+import shutil
 
 import pytest
 
@@ -147,3 +148,39 @@ def test_an_interrupted_stage_leaves_no_entry_and_the_next_run_computes_it(tmp_p
     again, same = runner.stage("mlp", {"mlp": CI.mlp}, lambda: {"rms": 3.0})
     assert (again, same) == ({"rms": 2.0}, key) and runner.records[-1].status == "reused"
     assert dataclasses.asdict(runner.records[-1])["computed_s"] is not None
+
+
+def test_a_study_killed_mid_fit_resumes_from_its_checkpoint_with_identical_metrics(three_runs, toy_dir, tmp_path,
+                                                                                   monkeypatch):
+    """relu-deep killed right after its first checkpoint (step 100 of 300): the next run resumes it there and
+    writes the metrics.json of the uninterrupted run, byte for byte."""
+    from helijax.training import checkpoints as ckpt_mod
+
+    cold, _, _, store_root = three_runs
+    st = str(tmp_path / "store")
+    shutil.copytree(store_root, st)
+    for name in ("relu-deep", "relu-deep-multistep", "rollout"):  # what a kill during relu-deep leaves undone
+        shutil.rmtree(os.path.join(st, cold["keys"][name]))
+    real_save, saved = ckpt_mod.Checkpoints.save, []
+
+    def save_then_die(self, step, *args, **kwargs):
+        real_save(self, step, *args, **kwargs)
+        if self.identity["model"] == "relu-deep":
+            saved.append(step)
+            self.wait()
+            raise Killed
+
+    monkeypatch.setattr(ckpt_mod.Checkpoints, "save", save_then_die)
+    with pytest.raises(Killed):
+        _run(CI, toy_dir, tmp_path / "reports", st)
+    assert saved == [100]
+    work = os.path.join(st, store.WORK, cold["keys"]["relu-deep"], "checkpoints")
+    assert "100" in os.listdir(work)  # the checkpoint the next run resumes from
+    assert not os.path.exists(os.path.join(st, cold["keys"]["relu-deep"]))  # and no entry
+    monkeypatch.setattr(ckpt_mod.Checkpoints, "save", real_save)
+    resumed = _run(CI, toy_dir, tmp_path / "reports", st)
+    assert resumed["status"]["relu-deep"] == "resumed"
+    assert [n for n, s in resumed["status"].items() if s in ("ran", "resumed")] == [
+        "relu-deep", "relu-deep-multistep", "rollout"]
+    assert resumed["metrics_bytes"] == cold["metrics_bytes"]
+    assert not os.path.exists(os.path.join(st, store.WORK, cold["keys"]["relu-deep"]))  # done: nothing to resume
