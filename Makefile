@@ -50,7 +50,7 @@ bench: ## speed/memory and time-to-accuracy benchmarks, JSON + figure under benc
 simulate: ## generate the simulator data set (CONFIG=paper|tiny, SEED) into the cache under data/ (reproduce imports it from there)
 	$(VENV)/bin/helijax simulate --preset $(CONFIG) --seed $(SEED)
 
-reproduce: ## the paper's whole study -> reports/<run>/ (DATA=dir to use imported logs, RECIPE=fast|paper, SET="path=value ...")
+reproduce: ## the paper's whole study -> reports/<run>/, reusing the stages kept in store/ (DATA=dir to use imported logs, RECIPE=fast|paper, SET="path=value ...")
 	$(VENV)/bin/helijax reproduce --config $(CONFIG) --seed $(SEED) --recipe $(RECIPE) --out $(OUT) $(if $(DATA),--data $(DATA)) $(if $(OVERWRITE),--overwrite) $(foreach s,$(SET),--set $(s))
 
 sweep-hidden-units: ## ReLU train/validation RMS against N (paper Fig. 6)
