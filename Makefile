@@ -50,7 +50,7 @@ bench: ## speed/memory and time-to-accuracy benchmarks, JSON + figure under benc
 simulate: ## generate the simulator data set (CONFIG=paper|tiny, SEED) into the cache under data/ (reproduce imports it from there)
 	$(VENV)/bin/helijax simulate --preset $(CONFIG) --seed $(SEED)
 
-reproduce: ## the paper's whole study -> reports/<run>/ (DATA=dir to use imported logs, RECIPE=fast|paper, SET="path=value ...")
+reproduce: ## the paper's whole study -> reports/<run>/, reusing the stages kept in store/ (DATA=dir to use imported logs, RECIPE=fast|paper, SET="path=value ...")
 	$(VENV)/bin/helijax reproduce --config $(CONFIG) --seed $(SEED) --recipe $(RECIPE) --out $(OUT) $(if $(DATA),--data $(DATA)) $(if $(OVERWRITE),--overwrite) $(foreach s,$(SET),--set $(s))
 
 sweep-hidden-units: ## ReLU train/validation RMS against N (paper Fig. 6)
@@ -76,5 +76,5 @@ mpc-diagnosis: ## why MPC loses flights: each model's stick rates against its da
 	@test -n "$(RUNS)" || { echo "make mpc-diagnosis: no RUNS and no make reproduce report under $(OUT)/ for CONFIG=$(CONFIG); run make reproduce first or pass RUNS=\"run ...\"" >&2; exit 2; }
 	$(PY) -m experiments.mpc_diagnosis $(RUNS) --seed $(SEED) --out $(OUT)/mpc-diagnosis-seed$(SEED) $(if $(OVERWRITE),--overwrite)
 
-clean: ## remove generated data, runs, reports and benchmark results
-	rm -rf data runs reports bench .pytest_cache
+clean: ## remove generated data, the stage store, runs, reports and benchmark results
+	rm -rf data store runs reports bench .pytest_cache
