@@ -34,23 +34,27 @@ def test_the_messages_of_arducopter_4_6():
     assert dataflash.events(log) is None and log.formats["XKF1"].columns[:2] == ["TimeUS", "C"]
 
 
-def test_a_copter_4_6_fragment_says_it_is_too_short():
-    assert _error(COPTER) == ("byte 81918: 2 bytes after the last message are not a DataFlash message (pass "
-                              "--skip-bad-rows to leave it out; it is then listed in the report)")
-    assert _error(COPTER, skip=True) == (
-        "the state data cover only 0.41 s (r XKF1[C=0] 140.19-140.59 s, q XKQ[C=0] 140.19-140.59 s, v XKF1[C=0] "
-        "140.19-140.59 s, w RATE 140.18-140.59 s), less than the shortest part, 3 s (--min-part-seconds): the log "
-        "holds no flight long enough")
+# Each fragment: its one line as read, and with --skip-bad-rows. pymavlink's test.BIN (the plane) was refused with
+# --skip-bad-rows as inconsistent (ṙ against v) before issue 36.
+FRAGMENTS = {
+    "copter-4.6.2": (COPTER, "byte 81918: 2 bytes after the last message are not a DataFlash message (pass "
+                     "--skip-bad-rows to leave it out; it is then listed in the report)",
+                     "the state data cover only 0.41 s (r XKF1[C=0] 140.19-140.59 s, q XKQ[C=0] 140.19-140.59 s, v "
+                     "XKF1[C=0] 140.19-140.59 s, w RATE 140.18-140.59 s), less than the shortest part, 3 s "
+                     "(--min-part-seconds): the log holds no flight long enough"),
+    "plane-3.8.2": (PLANE, "byte 65512: the last message (AHR2, 45 bytes) is cut off after 24 bytes (truncated log) "
+                    "(pass --skip-bad-rows to leave it out; it is then listed in the report)",
+                    "the state data cover only 0.76 s (r NKF1 81.80-82.77 s, q ATT 81.80-82.77 s, v NKF1 "
+                    "81.80-82.77 s, w IMU 81.79-82.77 s), less than the shortest part, 3 s (--min-part-seconds): the "
+                    "log holds no flight long enough"),
+}
 
 
-def test_a_plane_3_8_fragment_says_it_is_too_short():
-    """pymavlink's test.BIN: before issue 36 it was refused with --skip-bad-rows as inconsistent (ṙ against v)."""
-    assert _error(PLANE) == ("byte 65512: the last message (AHR2, 45 bytes) is cut off after 24 bytes (truncated "
-                             "log) (pass --skip-bad-rows to leave it out; it is then listed in the report)")
-    assert _error(PLANE, skip=True) == (
-        "the state data cover only 0.76 s (r NKF1 81.80-82.77 s, q ATT 81.80-82.77 s, v NKF1 81.80-82.77 s, w IMU "
-        "81.79-82.77 s), less than the shortest part, 3 s (--min-part-seconds): the log holds no flight long "
-        "enough")
+@pytest.mark.parametrize("name", sorted(FRAGMENTS))
+def test_a_fragment_names_its_bad_bytes_then_says_it_is_too_short(name):
+    path, as_read, skipped = FRAGMENTS[name]
+    assert _error(path) == as_read
+    assert _error(path, skip=True) == skipped
 
 
 def test_the_command_line_prints_only_that_line(tmp_path, capsys):
