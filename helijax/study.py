@@ -265,9 +265,7 @@ def _run_study(config, seed, recipe, data_dir, run_dir, cache_root, progress, ex
                 res.metrics[m]["rollout"] = b
         metrics = evaluation.with_improvement(res.metrics)
         relu = fits["relu-net"]
-        extra = {name: fits[name].facts for name in ("relu-deep", "relu-deep-multistep") if name in fits}
-        if "relu-net-ms" in fits:
-            extra["relu-net-ms"] = fits["relu-net-ms"].facts
+        extra = {name: fits[name].facts for name in ("relu-deep", "relu-deep-multistep", "relu-net-ms") if name in fits}
         figs = runner.step("figures", make_figures, tmp, prepared, metrics, res.preds, res.target, relu.params,
                            ablation, sweep, roll is not None, config, key)
         if block is not None:
